@@ -1,0 +1,5 @@
+//! calico-geometry (skeleton; see docs/architecture.md).
+
+mod error;
+
+pub use error::{Error, Result};

@@ -1,0 +1,1 @@
+//! Module camera (being written; see docs/architecture.md).

@@ -1,0 +1,1 @@
+//! Module config (being written; see docs/architecture.md).

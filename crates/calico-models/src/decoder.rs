@@ -1,0 +1,1 @@
+//! Module decoder (being written; see docs/architecture.md).

@@ -1,0 +1,1 @@
+//! Module fuser (being written; see docs/architecture.md).

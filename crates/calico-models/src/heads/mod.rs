@@ -1,0 +1,1 @@
+//! Module heads (being written; see docs/architecture.md).

@@ -1,0 +1,1 @@
+//! Module lidar (being written; see docs/architecture.md).

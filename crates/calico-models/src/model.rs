@@ -1,0 +1,1 @@
+//! Module model (being written; see docs/architecture.md).

@@ -1,0 +1,1 @@
+//! Module nn (being written; see docs/architecture.md).

@@ -1,0 +1,48 @@
+//! See <https://github.com/matklad/cargo-xtask/>.
+//!
+//! `cargo xtask <command>` is calico's task runner: every user-facing job (generating the synthetic world,
+//! inspecting a dataset, clustering, pooling, pre-training) is a subcommand here, and each subcommand lives in
+//! its own module with its own `Args`. The work itself is done by the library crates; this binary parses
+//! arguments, reports progress and prints results.
+
+mod cluster;
+mod info;
+mod pool;
+mod pretrain;
+mod synth;
+mod util;
+
+use clap::{Parser, Subcommand};
+
+/// calico's task runner.
+#[derive(Debug, Parser)]
+#[command(name = "cargo xtask", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run the CALICO pre-training pipeline (default: the built-in synthetic world, tiny preset).
+    Pretrain(pretrain::Args),
+    /// Write the procedural driving world as a genuine nuScenes v1.0 dataset.
+    Synth(synth::Args),
+    /// Print one JSON object describing a nuScenes-format dataset.
+    Info(info::Args),
+    /// Run DBSCAN alone on a raw float32 point file.
+    Cluster(cluster::Args),
+    /// Semantic pooling for every keyframe of a dataset, cached on disk.
+    Pool(pool::Args),
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Pretrain(args) => pretrain::run(args),
+        Command::Synth(args) => synth::run(args),
+        Command::Info(args) => info::run(args),
+        Command::Cluster(args) => cluster::run(args),
+        Command::Pool(args) => pool::run(args),
+    }
+}
