@@ -5,7 +5,9 @@
 //! `global_from_lidar = global_from_ego * ego_from_lidar`.
 //! nuScenes quaternions are `[w, x, y, z]` (pyquaternion order).
 
-use nalgebra::{Isometry3, Matrix3, Matrix4, Point3, Quaternion, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{
+    Isometry3, Matrix3, Matrix4, Point3, Quaternion, Rotation3, Translation3, UnitQuaternion, Vector3,
+};
 
 use crate::error::{Error, Result};
 
@@ -16,7 +18,10 @@ use crate::error::{Error, Result};
 pub fn isometry_from_wxyz(translation: [f64; 3], rotation_wxyz: [f64; 4]) -> Isometry3<f64> {
     let [w, x, y, z] = rotation_wxyz;
     let rotation = UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z));
-    Isometry3::from_parts(Translation3::new(translation[0], translation[1], translation[2]), rotation)
+    Isometry3::from_parts(
+        Translation3::new(translation[0], translation[1], translation[2]),
+        rotation,
+    )
 }
 
 /// Like [`isometry_from_wxyz`], but refuses a quaternion that is zero, non-finite, or far from unit norm
@@ -27,7 +32,10 @@ pub fn try_isometry_from_wxyz(translation: [f64; 3], rotation_wxyz: [f64; 4]) ->
         return Err(Error::BadQuaternion { wxyz: rotation_wxyz });
     }
     if let Some(bad) = translation.iter().find(|v| !v.is_finite()) {
-        return Err(Error::NotRigid { reason: "non-finite translation", deviation: *bad });
+        return Err(Error::NotRigid {
+            reason: "non-finite translation",
+            deviation: *bad,
+        });
     }
     Ok(isometry_from_wxyz(translation, rotation_wxyz))
 }
@@ -71,20 +79,32 @@ pub fn matrix4_from_isometry(iso: &Isometry3<f64>) -> Matrix4<f64> {
 /// (tolerance 1e-6), or an entry is non-finite.
 pub fn isometry_from_matrix4(m: &Matrix4<f64>) -> Result<Isometry3<f64>> {
     if m.iter().any(|v| !v.is_finite()) {
-        return Err(Error::NotRigid { reason: "non-finite entry", deviation: f64::NAN });
+        return Err(Error::NotRigid {
+            reason: "non-finite entry",
+            deviation: f64::NAN,
+        });
     }
     let last_row_dev = m[(3, 0)].abs() + m[(3, 1)].abs() + m[(3, 2)].abs() + (m[(3, 3)] - 1.0).abs();
     if last_row_dev > 1e-9 {
-        return Err(Error::NotRigid { reason: "last row is not 0 0 0 1", deviation: last_row_dev });
+        return Err(Error::NotRigid {
+            reason: "last row is not 0 0 0 1",
+            deviation: last_row_dev,
+        });
     }
     let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
     let ortho_dev = (r.transpose() * r - Matrix3::identity()).abs().max();
     if ortho_dev > 1e-6 {
-        return Err(Error::NotRigid { reason: "rotation block is not orthonormal", deviation: ortho_dev });
+        return Err(Error::NotRigid {
+            reason: "rotation block is not orthonormal",
+            deviation: ortho_dev,
+        });
     }
     let det = r.determinant();
     if (det - 1.0).abs() > 1e-6 {
-        return Err(Error::NotRigid { reason: "rotation block has determinant != 1", deviation: det - 1.0 });
+        return Err(Error::NotRigid {
+            reason: "rotation block has determinant != 1",
+            deviation: det - 1.0,
+        });
     }
     let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
     let t = Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]);
@@ -126,7 +146,7 @@ pub fn transform_points_in_place(
 
 /// Checks that a flat buffer of `len` floats holds whole points of `stride >= 3` floats.
 pub(crate) fn check_stride(len: usize, stride: usize) -> Result<()> {
-    if stride < 3 || len % stride != 0 {
+    if stride < 3 || !len.is_multiple_of(stride) {
         return Err(Error::PointStride { len, stride });
     }
     Ok(())
@@ -150,7 +170,10 @@ mod tests {
     #[test]
     fn yaw_round_trip_and_wrap() {
         for yaw in [-3.0, -1.0, 0.0, 0.5, 2.9, PI] {
-            assert!((yaw_from_rotation(&rotation_from_yaw(yaw)) - yaw).abs() < 1e-12, "{yaw}");
+            assert!(
+                (yaw_from_rotation(&rotation_from_yaw(yaw)) - yaw).abs() < 1e-12,
+                "{yaw}"
+            );
         }
         assert!((wrap_angle(3.0 * PI) - PI).abs() < 1e-12);
         assert!((wrap_angle(-PI) - PI).abs() < 1e-12);
@@ -164,10 +187,16 @@ mod tests {
         assert!((back.to_homogeneous() - iso.to_homogeneous()).abs().max() < 1e-12);
         let mut scaled = matrix4_from_isometry(&iso);
         scaled[(0, 0)] *= 1.1;
-        assert!(matches!(isometry_from_matrix4(&scaled), Err(Error::NotRigid { .. })));
+        assert!(matches!(
+            isometry_from_matrix4(&scaled),
+            Err(Error::NotRigid { .. })
+        ));
         let mut mirrored = Matrix4::identity();
         mirrored[(0, 0)] = -1.0;
-        assert!(matches!(isometry_from_matrix4(&mirrored), Err(Error::NotRigid { .. })));
+        assert!(matches!(
+            isometry_from_matrix4(&mirrored),
+            Err(Error::NotRigid { .. })
+        ));
         assert!(try_isometry_from_wxyz([0.0; 3], [0.0; 4]).is_err());
         assert!(try_isometry_from_wxyz([0.0; 3], [1.0, 0.0, 0.0, 0.0]).is_ok());
     }
@@ -176,7 +205,10 @@ mod tests {
     fn wxyz_round_trip() {
         let q = [0.5f64, -0.5, 0.5, 0.5];
         let iso = isometry_from_wxyz([0.0; 3], q);
-        assert_eq!(wxyz_from_rotation(&iso.rotation).map(|v| (v * 1e9).round()), q.map(|v| (v * 1e9).round()));
+        assert_eq!(
+            wxyz_from_rotation(&iso.rotation).map(|v| (v * 1e9).round()),
+            q.map(|v| (v * 1e9).round())
+        );
     }
 
     #[test]
@@ -188,7 +220,10 @@ mod tests {
         for (a, b) in pts.iter().zip(expect) {
             assert!((a - b).abs() < 1e-6, "{pts:?}");
         }
-        assert!(matches!(transform_points_in_place(&iso, &mut pts, 4), Err(Error::PointStride { len: 10, stride: 4 })));
+        assert!(matches!(
+            transform_points_in_place(&iso, &mut pts, 4),
+            Err(Error::PointStride { len: 10, stride: 4 })
+        ));
         assert!(transform_points_in_place(&iso, &mut pts, 2).is_err());
     }
 }

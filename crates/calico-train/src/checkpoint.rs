@@ -1,0 +1,162 @@
+//! Checkpoints: weights, optimizer moments and RNG state in one safetensors file, written atomically.
+//!
+//! Layout: tensors `model.<var>` (the weights, named as in the `VarMap`, i.e. BEVFusion's checkpoint keys),
+//! `optim.m.<var>` and `optim.v.<var>` (AdamW moments); the safetensors metadata holds `calico.step`,
+//! `calico.epoch`, `calico.rng` (the ChaCha8 seed, stream and word position) and `calico.extra` (JSON).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use candle_nn::VarMap;
+use rand_chacha::ChaCha8Rng;
+use rand_chacha::rand_core::SeedableRng;
+
+use crate::atomic::write_atomic;
+use crate::error::{Error, Result, io_err};
+use crate::optim::{AdamW, named_vars};
+
+/// The exact position of a `ChaCha8Rng`, so a resumed run draws the same numbers.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RngState {
+    /// The 32-byte seed.
+    pub seed: [u8; 32],
+    /// The stream id.
+    pub stream: u64,
+    /// The word position within the stream.
+    pub word_pos: u128,
+}
+
+impl RngState {
+    /// Captures the position of `rng`.
+    pub fn of(rng: &ChaCha8Rng) -> Self {
+        Self { seed: rng.get_seed(), stream: rng.get_stream(), word_pos: rng.get_word_pos() }
+    }
+
+    /// A generator at exactly this position.
+    pub fn restore(&self) -> ChaCha8Rng {
+        let mut rng = ChaCha8Rng::from_seed(self.seed);
+        rng.set_stream(self.stream);
+        rng.set_word_pos(self.word_pos);
+        rng
+    }
+
+    fn encode(&self) -> String {
+        let seed: String = self.seed.iter().map(|b| format!("{b:02x}")).collect();
+        format!("{seed}:{}:{}", self.stream, self.word_pos)
+    }
+
+    fn decode(text: &str) -> Option<Self> {
+        let mut parts = text.split(':');
+        let seed_hex = parts.next()?;
+        let stream = parts.next()?.parse().ok()?;
+        let word_pos = parts.next()?.parse().ok()?;
+        if seed_hex.len() != 64 || parts.next().is_some() {
+            return None;
+        }
+        let mut seed = [0u8; 32];
+        for (i, byte) in seed.iter_mut().enumerate() {
+            *byte = u8::from_str_radix(seed_hex.get(2 * i..2 * i + 2)?, 16).ok()?;
+        }
+        Some(Self { seed, stream, word_pos })
+    }
+}
+
+/// Where a run stands when it is checkpointed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CheckpointMeta {
+    /// Optimizer steps done.
+    pub step: u64,
+    /// Epochs completed.
+    pub epoch: u64,
+    /// The training RNG's position.
+    pub rng: RngState,
+    /// Free-form JSON the caller wants back on resume (stage name, best metric, ...).
+    pub extra: serde_json::Value,
+}
+
+/// Writes `model` (and `optimizer`'s state, when given) with `meta` to `path`, atomically.
+pub fn save_checkpoint(path: &Path, model: &VarMap, optimizer: Option<&AdamW>, meta: &CheckpointMeta) -> Result<()> {
+    let mut tensors: Vec<(String, Tensor)> =
+        named_vars(model).into_iter().map(|(name, var)| (format!("model.{name}"), var.as_tensor().clone())).collect();
+    if let Some(opt) = optimizer {
+        tensors.extend(opt.state_tensors());
+    }
+    let metadata = HashMap::from([
+        ("calico.step".to_string(), meta.step.to_string()),
+        ("calico.epoch".to_string(), meta.epoch.to_string()),
+        ("calico.rng".to_string(), meta.rng.encode()),
+        ("calico.extra".to_string(), meta.extra.to_string()),
+    ]);
+    let bytes = safetensors::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), Some(metadata))
+        .map_err(|e| Error::BadCheckpoint { path: path.to_path_buf(), reason: e.to_string() })?;
+    write_atomic(path, &bytes)
+}
+
+/// A checkpoint read back from disk.
+#[derive(Debug)]
+pub struct LoadedCheckpoint {
+    /// The file it came from.
+    pub path: PathBuf,
+    /// Its metadata.
+    pub meta: CheckpointMeta,
+    tensors: HashMap<String, Tensor>,
+}
+
+impl LoadedCheckpoint {
+    /// Reads and validates a checkpoint written by [`save_checkpoint`].
+    pub fn read(path: &Path, device: &Device) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(io_err("read", path))?;
+        let bad = |reason: String| Error::BadCheckpoint { path: path.to_path_buf(), reason };
+        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+        let md = header.metadata().clone().unwrap_or_default();
+        let field = |key: &str| md.get(key).ok_or_else(|| bad(format!("metadata lacks `{key}`")));
+        let meta = CheckpointMeta {
+            step: field("calico.step")?.parse().map_err(|_| bad("calico.step is not a number".into()))?,
+            epoch: field("calico.epoch")?.parse().map_err(|_| bad("calico.epoch is not a number".into()))?,
+            rng: RngState::decode(field("calico.rng")?).ok_or_else(|| bad("calico.rng is malformed".into()))?,
+            extra: serde_json::from_str(field("calico.extra")?).map_err(|e| bad(format!("calico.extra: {e}")))?,
+        };
+        let tensors = candle_core::safetensors::load_buffer(&bytes, device)?;
+        Ok(Self { path: path.to_path_buf(), meta, tensors })
+    }
+
+    /// Copies the weights into `model`: every variable must be present with the same shape.
+    pub fn restore_model(&self, model: &VarMap) -> Result<()> {
+        self.restore_model_prefixed(model, "")
+    }
+
+    /// Copies the weights whose names start with `prefix` into `model`, e.g. the LiDAR encoder of a
+    /// pre-training run into the LiDAR branch of a detector (`prefix` is matched against the variable names of
+    /// `model`). Variables of `model` outside `prefix` are left as they are.
+    pub fn restore_model_prefixed(&self, model: &VarMap, prefix: &str) -> Result<()> {
+        for (name, var) in named_vars(model).into_iter().filter(|(n, _)| n.starts_with(prefix)) {
+            let key = format!("model.{name}");
+            let t = self.tensors.get(&key).ok_or_else(|| Error::BadCheckpoint {
+                path: self.path.clone(),
+                reason: format!("has no tensor `{key}`"),
+            })?;
+            if t.shape() != var.as_tensor().shape() {
+                return Err(Error::BadCheckpoint {
+                    path: self.path.clone(),
+                    reason: format!("`{key}` has shape {:?}, the model {:?}", t.shape(), var.as_tensor().shape()),
+                });
+            }
+            var.set(&t.to_dtype(var.as_tensor().dtype())?)?;
+        }
+        Ok(())
+    }
+
+    /// Restores `optimizer`'s moments and step count.
+    pub fn restore_optimizer(&self, optimizer: &mut AdamW) -> Result<()> {
+        optimizer.load_state(&self.tensors, self.meta.step).map_err(|e| Error::BadCheckpoint {
+            path: self.path.clone(),
+            reason: e.to_string(),
+        })
+    }
+
+    /// The tensor stored under `name` (e.g. `model.encoders.lidar...`), if any.
+    pub fn tensor(&self, name: &str) -> Option<&Tensor> {
+        self.tensors.get(name)
+    }
+}

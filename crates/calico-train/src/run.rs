@@ -1,0 +1,123 @@
+//! Run folders: the resolved config, a JSON-lines metrics log, checkpoints and plots of one training run.
+//!
+//! ```text
+//! <run>/config.toml          the fully resolved config (written once, checked on resume)
+//! <run>/metrics.jsonl        one JSON object per logged step, appended and flushed line by line
+//! <run>/checkpoints/last.safetensors   the newest good checkpoint (atomic)
+//! <run>/<name>.png           plots
+//! ```
+
+use std::fs::{self, File, OpenOptions};
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+
+use crate::atomic::write_atomic;
+use crate::error::{Error, Result, io_err};
+
+/// One training run's folder.
+#[derive(Debug, Clone)]
+pub struct RunDir {
+    root: PathBuf,
+}
+
+impl RunDir {
+    /// Creates (or reopens) the folder `root`.
+    pub fn create(root: &Path) -> Result<Self> {
+        fs::create_dir_all(root.join("checkpoints")).map_err(io_err("create folder", root))?;
+        Ok(Self { root: root.to_path_buf() })
+    }
+
+    /// The folder.
+    pub fn path(&self) -> &Path {
+        &self.root
+    }
+
+    /// `<run>/config.toml`.
+    pub fn config_path(&self) -> PathBuf {
+        self.root.join("config.toml")
+    }
+
+    /// `<run>/metrics.jsonl`.
+    pub fn metrics_path(&self) -> PathBuf {
+        self.root.join("metrics.jsonl")
+    }
+
+    /// `<run>/checkpoints/<name>.safetensors`.
+    pub fn checkpoint_path(&self, name: &str) -> PathBuf {
+        self.root.join("checkpoints").join(format!("{name}.safetensors"))
+    }
+
+    /// Writes the resolved config as TOML (atomically).
+    pub fn write_config<C: Serialize>(&self, config: &C) -> Result<()> {
+        let path = self.config_path();
+        let text = toml::to_string_pretty(config)
+            .map_err(|e| Error::BadConfig { path: path.clone(), reason: e.to_string() })?;
+        write_atomic(&path, text.as_bytes())
+    }
+
+    /// Reads the config written by [`RunDir::write_config`].
+    pub fn read_config<C: DeserializeOwned>(&self) -> Result<C> {
+        let path = self.config_path();
+        let text = fs::read_to_string(&path).map_err(io_err("read", &path))?;
+        toml::from_str(&text).map_err(|e| Error::BadConfig { path, reason: e.to_string() })
+    }
+
+    /// Opens the metrics log for appending. On resume, lines for steps after `keep_up_to_step` (written after
+    /// the last checkpoint) are dropped first, so the log never holds a step twice.
+    pub fn metrics_log(&self, keep_up_to_step: Option<u64>) -> Result<MetricsLog> {
+        let path = self.metrics_path();
+        if let Some(last) = keep_up_to_step {
+            truncate_after_step(&path, last)?;
+        }
+        let file = OpenOptions::new().create(true).append(true).open(&path).map_err(io_err("open", &path))?;
+        Ok(MetricsLog { path, file })
+    }
+}
+
+fn truncate_after_step(path: &Path, last: u64) -> Result<()> {
+    let Ok(file) = File::open(path) else { return Ok(()) };
+    let mut kept = String::new();
+    for line in BufReader::new(file).lines() {
+        let line = line.map_err(io_err("read", path))?;
+        let step = serde_json::from_str::<serde_json::Value>(&line).ok().and_then(|v| v.get("step")?.as_u64());
+        if step.is_none_or(|s| s <= last) {
+            kept.push_str(&line);
+            kept.push('\n');
+        }
+    }
+    write_atomic(path, kept.as_bytes())
+}
+
+/// An append-only JSON-lines log; each record is flushed as it is written.
+#[derive(Debug)]
+pub struct MetricsLog {
+    path: PathBuf,
+    file: File,
+}
+
+impl MetricsLog {
+    /// Appends one record (serialised as one JSON line).
+    pub fn append<R: Serialize>(&mut self, record: &R) -> Result<()> {
+        let mut line = serde_json::to_string(record)
+            .map_err(|e| Error::BadConfig { path: self.path.clone(), reason: e.to_string() })?;
+        line.push('\n');
+        self.file.write_all(line.as_bytes()).map_err(io_err("append", &self.path))?;
+        self.file.flush().map_err(io_err("flush", &self.path))
+    }
+
+    /// Reads every record of the log at `path`.
+    pub fn read_all(path: &Path) -> Result<Vec<serde_json::Value>> {
+        let file = File::open(path).map_err(io_err("open", path))?;
+        BufReader::new(file)
+            .lines()
+            .map(|line| {
+                let line = line.map_err(io_err("read", path))?;
+                serde_json::from_str(&line)
+                    .map_err(|e| Error::BadConfig { path: path.to_path_buf(), reason: e.to_string() })
+            })
+            .collect()
+    }
+}

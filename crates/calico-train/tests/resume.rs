@@ -1,0 +1,144 @@
+//! Resuming from a checkpoint gives exactly the weights of an uninterrupted run.
+
+use calico_train::{
+    AdamW, AdamWConfig, CheckpointMeta, CosineSchedule, LoadedCheckpoint, RngState, RunDir, save_checkpoint,
+};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{Module, VarBuilder, VarMap};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rand_chacha::rand_core::SeedableRng;
+
+struct Setup {
+    varmap: VarMap,
+    model: candle_nn::Sequential,
+}
+
+fn setup() -> Setup {
+    let device = Device::Cpu;
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+    let model = candle_nn::seq()
+        .add(candle_nn::linear(4, 8, vb.pp("fc1")).unwrap())
+        .add(candle_nn::Activation::Relu)
+        .add(candle_nn::linear(8, 1, vb.pp("fc2")).unwrap());
+    // VarMap initialisation draws from candle's global RNG: overwrite with seeded values.
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    for (_, var) in calico_train::named_vars(&varmap) {
+        let n = var.as_tensor().elem_count();
+        let values: Vec<f32> = (0..n).map(|_| rng.random_range(-0.5..0.5)).collect();
+        var.set(&Tensor::from_vec(values, var.as_tensor().shape(), &device).unwrap()).unwrap();
+    }
+    Setup { varmap, model }
+}
+
+/// One step on a batch drawn from `rng` (so the RNG position matters).
+fn train_step(s: &Setup, opt: &mut AdamW, rng: &mut ChaCha8Rng, total: u64) {
+    let device = Device::Cpu;
+    let xs: Vec<f32> = (0..16 * 4).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let x = Tensor::from_vec(xs, (16, 4), &device).unwrap();
+    let y = x.sum_keepdim(1).unwrap();
+    let loss = (s.model.forward(&x).unwrap() - y).unwrap().sqr().unwrap().mean_all().unwrap();
+    let grads = loss.backward().unwrap();
+    let schedule = CosineSchedule { warmup_steps: 3, warmup_ratio: 1.0 / 3.0, min_ratio: 1e-3 };
+    let lr = opt.config().lr * schedule.factor(opt.step_count(), total);
+    opt.step(&grads, lr).unwrap();
+}
+
+fn weights(varmap: &VarMap) -> Vec<f32> {
+    calico_train::named_vars(varmap)
+        .into_iter()
+        .flat_map(|(_, v)| v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap())
+        .collect()
+}
+
+#[test]
+fn k_steps_stop_resume_k_steps_equals_2k_steps() {
+    let cfg = AdamWConfig { lr: 1e-2, ..AdamWConfig::calico_pretrain() };
+    let k = 6;
+    // Uninterrupted.
+    let s = setup();
+    let mut opt = AdamW::new(&s.varmap, cfg.clone()).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    for _ in 0..2 * k {
+        train_step(&s, &mut opt, &mut rng, 2 * k);
+    }
+    let straight = weights(&s.varmap);
+
+    // k steps, checkpoint, fresh process state, resume.
+    let dir = tempfile::tempdir().unwrap();
+    let run = RunDir::create(dir.path()).unwrap();
+    let s1 = setup();
+    let mut opt1 = AdamW::new(&s1.varmap, cfg.clone()).unwrap();
+    let mut rng1 = ChaCha8Rng::seed_from_u64(1);
+    for _ in 0..k {
+        train_step(&s1, &mut opt1, &mut rng1, 2 * k);
+    }
+    let meta = CheckpointMeta { step: k, epoch: 0, rng: RngState::of(&rng1), extra: serde_json::json!({}) };
+    save_checkpoint(&run.checkpoint_path("last"), &s1.varmap, Some(&opt1), &meta).unwrap();
+    drop((s1, opt1, rng1));
+
+    let s2 = setup();
+    let mut opt2 = AdamW::new(&s2.varmap, cfg).unwrap();
+    let ckpt = LoadedCheckpoint::read(&run.checkpoint_path("last"), &Device::Cpu).unwrap();
+    ckpt.restore_model(&s2.varmap).unwrap();
+    ckpt.restore_optimizer(&mut opt2).unwrap();
+    let mut rng2 = ckpt.meta.rng.restore();
+    assert_eq!(opt2.step_count(), k);
+    for _ in 0..k {
+        train_step(&s2, &mut opt2, &mut rng2, 2 * k);
+    }
+    let resumed = weights(&s2.varmap);
+    assert_eq!(straight, resumed, "resumed weights differ from the uninterrupted run");
+    assert_ne!(straight, weights(&setup().varmap), "training changed nothing");
+}
+
+#[test]
+fn a_checkpoint_for_another_model_is_refused_with_the_file_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("other.safetensors");
+    let device = Device::Cpu;
+    let other = VarMap::new();
+    let _ = candle_nn::linear(3, 3, VarBuilder::from_varmap(&other, DType::F32, &device).pp("fc1")).unwrap();
+    let meta =
+        CheckpointMeta { step: 1, epoch: 0, rng: RngState::of(&ChaCha8Rng::seed_from_u64(0)), extra: serde_json::json!(null) };
+    save_checkpoint(&path, &other, None, &meta).unwrap();
+    let ckpt = LoadedCheckpoint::read(&path, &device).unwrap();
+    let err = ckpt.restore_model(&setup().varmap).unwrap_err().to_string();
+    assert!(err.contains("other.safetensors") && err.contains("shape"), "{err}");
+    std::fs::write(&path, b"not a safetensors file").unwrap();
+    let err = LoadedCheckpoint::read(&path, &device).unwrap_err().to_string();
+    assert!(err.contains("other.safetensors"), "{err}");
+}
+
+#[test]
+fn metrics_log_drops_lines_past_the_checkpoint_on_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = RunDir::create(dir.path()).unwrap();
+    let mut log = run.metrics_log(None).unwrap();
+    for step in 1..=5u64 {
+        log.append(&serde_json::json!({"step": step, "loss": 1.0 / step as f64})).unwrap();
+    }
+    drop(log);
+    let mut log = run.metrics_log(Some(3)).unwrap();
+    log.append(&serde_json::json!({"step": 4, "loss": 0.3})).unwrap();
+    let steps: Vec<u64> = calico_train::MetricsLog::read_all(&run.metrics_path())
+        .unwrap()
+        .iter()
+        .map(|v| v["step"].as_u64().unwrap())
+        .collect();
+    assert_eq!(steps, vec![1, 2, 3, 4]);
+}
+
+#[test]
+fn plots_a_png() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("loss.png");
+    let series = vec![calico_train::Series {
+        name: "prc".into(),
+        points: (0..50).map(|i| (i as f64, (-(i as f64) / 10.0).exp())).collect(),
+    }];
+    calico_train::plot_series(&path, "loss", &series, (480, 320)).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    assert_eq!(&bytes[1..4], b"PNG");
+}

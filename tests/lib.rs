@@ -1,0 +1,5 @@
+//! Workspace-level tests for calico.
+//!
+//! This package holds no library code: its test targets check the whole tree (`tidy.rs`: every source file
+//! documents itself, stays under the size limit, and CI runs the README's test command) and run the `xtask`
+//! commands end to end on the built-in synthetic world.
