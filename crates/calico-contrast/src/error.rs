@@ -6,6 +6,19 @@ pub enum Error {
     /// An argument or configuration value is out of its documented range.
     #[error("invalid argument: {0}")]
     InvalidArgument(String),
+    /// Two inputs that must agree in length or shape do not.
+    #[error("shape mismatch in {what}: expected {expected}, got {got}")]
+    ShapeMismatch {
+        /// Which input.
+        what: &'static str,
+        /// The expected shape or length.
+        expected: String,
+        /// The shape or length found.
+        got: String,
+    },
+    /// A candle operation failed.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
 }
 
 /// `Result` with calico-contrast's [`Error`].
