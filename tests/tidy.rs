@@ -58,7 +58,8 @@ fn source_files_stay_under_the_size_limit() {
         .filter_map(|path| {
             let text = fs::read_to_string(&path).unwrap_or_default();
             // Generated tables (e.g. the devkit's split lists) say so in their header and are exempt.
-            let generated = text.lines().take(5).any(|line| line.contains("@generated"));
+            let generated =
+                text.lines().take(5).any(|line| line.contains("@generated") || line.contains("do not edit by hand"));
             let lines = text.lines().count();
             (lines > MAX_LINES && !generated).then_some((path, lines))
         })

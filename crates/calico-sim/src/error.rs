@@ -1,11 +1,48 @@
 //! The one error type of calico-sim.
 
+use std::path::PathBuf;
+
 /// Everything that can go wrong in calico-sim.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// An argument or configuration value is out of its documented range.
     #[error("invalid argument: {0}")]
     InvalidArgument(String),
+    /// Writing the dataset failed (tables, atomic blob writes).
+    #[error(transparent)]
+    Data(#[from] calico_data::Error),
+    /// A file or folder could not be created or written.
+    #[error("cannot write {path}: {source}")]
+    Io {
+        /// The path.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// An image could not be encoded.
+    #[error("cannot encode image {path}: {reason}")]
+    Encode {
+        /// The image path.
+        path: PathBuf,
+        /// The encoder's message.
+        reason: String,
+    },
+    /// The world admits no ego route (a grid with a single node).
+    #[error("no ego route in the world of {location}")]
+    NoRoute {
+        /// Location name.
+        location: &'static str,
+    },
+}
+
+impl Error {
+    /// An I/O error on `path`.
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.into(),
+            source,
+        }
+    }
 }
 
 /// `Result` with calico-sim's [`Error`].
