@@ -74,7 +74,9 @@ pub enum Error {
         token: String,
     },
     /// A `.pcd.bin` file whose length is not a whole number of 5-float points.
-    #[error("bad lidar file {path}: length {len_bytes} bytes is not a multiple of 20 (5 little-endian f32 per point)")]
+    #[error(
+        "bad lidar file {path}: length {len_bytes} bytes is not a multiple of 20 (5 little-endian f32 per point)"
+    )]
     BadPointFile {
         /// The file.
         path: PathBuf,
@@ -153,12 +155,35 @@ pub enum Error {
         /// What is wrong.
         reason: String,
     },
+    /// A TFRecord framing fault (truncation, CRC mismatch, absurd length) at a record's byte offset.
+    #[error("bad tfrecord {path} at byte {offset}: {fault}")]
+    TfRecord {
+        /// The file.
+        path: PathBuf,
+        /// Byte offset of the record header.
+        offset: u64,
+        /// What is wrong.
+        fault: crate::waymo::RecordFault,
+    },
+    /// A Waymo record that does not decode into a usable `Frame`.
+    #[error("bad waymo frame in {path} (record at byte {offset}): {reason}")]
+    BadFrame {
+        /// The file.
+        path: PathBuf,
+        /// Byte offset of the record header.
+        offset: u64,
+        /// What is wrong.
+        reason: String,
+    },
 }
 
 impl Error {
     /// Wraps an io error with its path.
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Error::Io { path: path.into(), source }
+        Error::Io {
+            path: path.into(),
+            source,
+        }
     }
 }
 

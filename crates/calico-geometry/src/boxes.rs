@@ -119,8 +119,9 @@ impl Box3d {
         Ok(n)
     }
 
-    /// The eight corners in nuScenes `Box.corners()` order: first the four top corners (z = +h/2) then the four
-    /// bottom ones; within each, (front-left, front-right, rear-right, rear-left) with front = +x of the box.
+    /// The eight corners in nuScenes `Box.corners()` order: first the four front corners (+x of the box, along its
+    /// length), then the four rear ones; within each face (left-top, right-top, right-bottom, left-bottom), with
+    /// left = +y and top = +z of the box.
     pub fn corners(&self) -> [Point3<f32>; 8] {
         let [w, l, h] = self.size_wlh_m.map(|v| 0.5 * v);
         let xs = [l, l, l, l, -l, -l, -l, -l];
