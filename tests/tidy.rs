@@ -48,7 +48,10 @@ fn every_source_file_opens_with_module_docs() {
             !text.trim_start().starts_with("//!")
         })
         .collect();
-    assert!(offenders.is_empty(), "files without a leading `//!` doc comment: {offenders:#?}");
+    assert!(
+        offenders.is_empty(),
+        "files without a leading `//!` doc comment: {offenders:#?}"
+    );
 }
 
 #[test]
@@ -58,13 +61,18 @@ fn source_files_stay_under_the_size_limit() {
         .filter_map(|path| {
             let text = fs::read_to_string(&path).unwrap_or_default();
             // Generated tables (e.g. the devkit's split lists) say so in their header and are exempt.
-            let generated =
-                text.lines().take(5).any(|line| line.contains("@generated") || line.contains("do not edit by hand"));
+            let generated = text
+                .lines()
+                .take(5)
+                .any(|line| line.contains("@generated") || line.contains("do not edit by hand"));
             let lines = text.lines().count();
             (lines > MAX_LINES && !generated).then_some((path, lines))
         })
         .collect();
-    assert!(offenders.is_empty(), "files over {MAX_LINES} lines (split them): {offenders:#?}");
+    assert!(
+        offenders.is_empty(),
+        "files over {MAX_LINES} lines (split them): {offenders:#?}"
+    );
 }
 
 #[test]
@@ -77,7 +85,10 @@ fn ci_runs_the_readme_test_command() {
         .map(str::trim)
         .find(|line| line.starts_with("cargo test"))
         .expect("the README names a `cargo test` command");
-    assert!(ci.contains(command), ".ci/run does not run the README's test command `{command}`");
+    assert!(
+        ci.contains(command),
+        ".ci/run does not run the README's test command `{command}`"
+    );
 }
 
 #[test]

@@ -30,7 +30,11 @@ pub struct RngState {
 impl RngState {
     /// Captures the position of `rng`.
     pub fn of(rng: &ChaCha8Rng) -> Self {
-        Self { seed: rng.get_seed(), stream: rng.get_stream(), word_pos: rng.get_word_pos() }
+        Self {
+            seed: rng.get_seed(),
+            stream: rng.get_stream(),
+            word_pos: rng.get_word_pos(),
+        }
     }
 
     /// A generator at exactly this position.
@@ -58,7 +62,11 @@ impl RngState {
         for (i, byte) in seed.iter_mut().enumerate() {
             *byte = u8::from_str_radix(seed_hex.get(2 * i..2 * i + 2)?, 16).ok()?;
         }
-        Some(Self { seed, stream, word_pos })
+        Some(Self {
+            seed,
+            stream,
+            word_pos,
+        })
     }
 }
 
@@ -76,9 +84,16 @@ pub struct CheckpointMeta {
 }
 
 /// Writes `model` (and `optimizer`'s state, when given) with `meta` to `path`, atomically.
-pub fn save_checkpoint(path: &Path, model: &VarMap, optimizer: Option<&AdamW>, meta: &CheckpointMeta) -> Result<()> {
-    let mut tensors: Vec<(String, Tensor)> =
-        named_vars(model).into_iter().map(|(name, var)| (format!("model.{name}"), var.as_tensor().clone())).collect();
+pub fn save_checkpoint(
+    path: &Path,
+    model: &VarMap,
+    optimizer: Option<&AdamW>,
+    meta: &CheckpointMeta,
+) -> Result<()> {
+    let mut tensors: Vec<(String, Tensor)> = named_vars(model)
+        .into_iter()
+        .map(|(name, var)| (format!("model.{name}"), var.as_tensor().clone()))
+        .collect();
     if let Some(opt) = optimizer {
         tensors.extend(opt.state_tensors());
     }
@@ -89,7 +104,10 @@ pub fn save_checkpoint(path: &Path, model: &VarMap, optimizer: Option<&AdamW>, m
         ("calico.extra".to_string(), meta.extra.to_string()),
     ]);
     let bytes = safetensors::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), Some(metadata))
-        .map_err(|e| Error::BadCheckpoint { path: path.to_path_buf(), reason: e.to_string() })?;
+        .map_err(|e| Error::BadCheckpoint {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })?;
     write_atomic(path, &bytes)
 }
 
@@ -107,18 +125,31 @@ impl LoadedCheckpoint {
     /// Reads and validates a checkpoint written by [`save_checkpoint`].
     pub fn read(path: &Path, device: &Device) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(io_err("read", path))?;
-        let bad = |reason: String| Error::BadCheckpoint { path: path.to_path_buf(), reason };
+        let bad = |reason: String| Error::BadCheckpoint {
+            path: path.to_path_buf(),
+            reason,
+        };
         let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
         let md = header.metadata().clone().unwrap_or_default();
         let field = |key: &str| md.get(key).ok_or_else(|| bad(format!("metadata lacks `{key}`")));
         let meta = CheckpointMeta {
-            step: field("calico.step")?.parse().map_err(|_| bad("calico.step is not a number".into()))?,
-            epoch: field("calico.epoch")?.parse().map_err(|_| bad("calico.epoch is not a number".into()))?,
-            rng: RngState::decode(field("calico.rng")?).ok_or_else(|| bad("calico.rng is malformed".into()))?,
-            extra: serde_json::from_str(field("calico.extra")?).map_err(|e| bad(format!("calico.extra: {e}")))?,
+            step: field("calico.step")?
+                .parse()
+                .map_err(|_| bad("calico.step is not a number".into()))?,
+            epoch: field("calico.epoch")?
+                .parse()
+                .map_err(|_| bad("calico.epoch is not a number".into()))?,
+            rng: RngState::decode(field("calico.rng")?)
+                .ok_or_else(|| bad("calico.rng is malformed".into()))?,
+            extra: serde_json::from_str(field("calico.extra")?)
+                .map_err(|e| bad(format!("calico.extra: {e}")))?,
         };
         let tensors = candle_core::safetensors::load_buffer(&bytes, device)?;
-        Ok(Self { path: path.to_path_buf(), meta, tensors })
+        Ok(Self {
+            path: path.to_path_buf(),
+            meta,
+            tensors,
+        })
     }
 
     /// Copies the weights into `model`: every variable must be present with the same shape.
@@ -130,7 +161,10 @@ impl LoadedCheckpoint {
     /// pre-training run into the LiDAR branch of a detector (`prefix` is matched against the variable names of
     /// `model`). Variables of `model` outside `prefix` are left as they are.
     pub fn restore_model_prefixed(&self, model: &VarMap, prefix: &str) -> Result<()> {
-        for (name, var) in named_vars(model).into_iter().filter(|(n, _)| n.starts_with(prefix)) {
+        for (name, var) in named_vars(model)
+            .into_iter()
+            .filter(|(n, _)| n.starts_with(prefix))
+        {
             let key = format!("model.{name}");
             let t = self.tensors.get(&key).ok_or_else(|| Error::BadCheckpoint {
                 path: self.path.clone(),
@@ -139,7 +173,11 @@ impl LoadedCheckpoint {
             if t.shape() != var.as_tensor().shape() {
                 return Err(Error::BadCheckpoint {
                     path: self.path.clone(),
-                    reason: format!("`{key}` has shape {:?}, the model {:?}", t.shape(), var.as_tensor().shape()),
+                    reason: format!(
+                        "`{key}` has shape {:?}, the model {:?}",
+                        t.shape(),
+                        var.as_tensor().shape()
+                    ),
                 });
             }
             var.set(&t.to_dtype(var.as_tensor().dtype())?)?;
@@ -149,10 +187,12 @@ impl LoadedCheckpoint {
 
     /// Restores `optimizer`'s moments and step count.
     pub fn restore_optimizer(&self, optimizer: &mut AdamW) -> Result<()> {
-        optimizer.load_state(&self.tensors, self.meta.step).map_err(|e| Error::BadCheckpoint {
-            path: self.path.clone(),
-            reason: e.to_string(),
-        })
+        optimizer
+            .load_state(&self.tensors, self.meta.step)
+            .map_err(|e| Error::BadCheckpoint {
+                path: self.path.clone(),
+                reason: e.to_string(),
+            })
     }
 
     /// The tensor stored under `name` (e.g. `model.encoders.lidar...`), if any.

@@ -34,7 +34,14 @@ pub struct AdamWConfig {
 impl AdamWConfig {
     /// The CALICO pre-training optimizer (spec §4.6: AdamW lr 1e-4, weight decay 0.01).
     pub fn calico_pretrain() -> Self {
-        Self { lr: 1e-4, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.01, grad_clip_norm: Some(35.0) }
+        Self {
+            lr: 1e-4,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 0.01,
+            grad_clip_norm: Some(35.0),
+        }
     }
 }
 
@@ -70,7 +77,9 @@ impl AdamW {
     /// Takes the given named variables (the order given is kept), with zero moments.
     pub fn from_named(vars: Vec<(String, Var)>, cfg: AdamWConfig) -> Result<Self> {
         if !(cfg.lr >= 0.0 && (0.0..1.0).contains(&cfg.beta1) && (0.0..1.0).contains(&cfg.beta2)) {
-            return Err(Error::InvalidArgument(format!("adamw hyper-parameters out of range: {cfg:?}")));
+            return Err(Error::InvalidArgument(format!(
+                "adamw hyper-parameters out of range: {cfg:?}"
+            )));
         }
         let slots = vars
             .into_iter()
@@ -104,7 +113,10 @@ impl AdamW {
         }
         let grad_norm = sum_sq.sqrt();
         if !grad_norm.is_finite() {
-            return Err(Error::NonFiniteLoss { step: self.step, value: grad_norm });
+            return Err(Error::NonFiniteLoss {
+                step: self.step,
+                value: grad_norm,
+            });
         }
         let clip = match self.cfg.grad_clip_norm {
             Some(max) if grad_norm > max => max / (grad_norm + 1e-6),
@@ -117,8 +129,14 @@ impl AdamW {
         let bias2 = 1.0 - b2.powi(t);
         let decay = 1.0 - lr * self.cfg.weight_decay;
         for slot in &mut self.slots {
-            let Some(g) = grads.get(slot.var.as_tensor()) else { continue };
-            let g = if clip < 1.0 { g.affine(clip, 0.0)? } else { g.clone() };
+            let Some(g) = grads.get(slot.var.as_tensor()) else {
+                continue;
+            };
+            let g = if clip < 1.0 {
+                g.affine(clip, 0.0)?
+            } else {
+                g.clone()
+            };
             slot.m = ((&slot.m * b1)? + (&g * (1.0 - b1))?)?;
             slot.v = ((&slot.v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
             let m_hat = (&slot.m / bias1)?;
@@ -134,7 +152,12 @@ impl AdamW {
     pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
         self.slots
             .iter()
-            .flat_map(|s| [(format!("optim.m.{}", s.name), s.m.clone()), (format!("optim.v.{}", s.name), s.v.clone())])
+            .flat_map(|s| {
+                [
+                    (format!("optim.m.{}", s.name), s.m.clone()),
+                    (format!("optim.v.{}", s.name), s.v.clone()),
+                ]
+            })
             .collect()
     }
 
@@ -143,7 +166,9 @@ impl AdamW {
         for slot in &mut self.slots {
             for (prefix, target) in [("optim.m.", &mut slot.m), ("optim.v.", &mut slot.v)] {
                 let key = format!("{prefix}{}", slot.name);
-                let t = tensors.get(&key).ok_or_else(|| Error::InvalidArgument(format!("missing {key}")))?;
+                let t = tensors
+                    .get(&key)
+                    .ok_or_else(|| Error::InvalidArgument(format!("missing {key}")))?;
                 if t.shape() != target.shape() {
                     return Err(Error::InvalidArgument(format!(
                         "{key} has shape {:?}, the variable {:?}",
@@ -161,7 +186,11 @@ impl AdamW {
 
 /// The variables of a `VarMap` sorted by name (the VarMap itself is a hash map: unsorted).
 pub fn named_vars(varmap: &VarMap) -> Vec<(String, Var)> {
-    let data = varmap.data().lock().map(|d| d.clone()).unwrap_or_else(|poisoned| poisoned.into_inner().clone());
+    let data = varmap
+        .data()
+        .lock()
+        .map(|d| d.clone())
+        .unwrap_or_else(|poisoned| poisoned.into_inner().clone());
     let mut vars: Vec<_> = data.into_iter().collect();
     vars.sort_by(|a, b| a.0.cmp(&b.0));
     vars

@@ -52,8 +52,14 @@ const COLORS: [RGBColor; 6] = [
 
 /// Draws `series` into a `width x height` PNG at `path` with a title and a legend.
 pub fn plot_series(path: &Path, title: &str, series: &[Series], size_px: (u32, u32)) -> Result<()> {
-    let err = |e: String| Error::Plot { path: path.to_path_buf(), reason: e };
-    let points = series.iter().flat_map(|s| s.points.iter()).filter(|(x, y)| x.is_finite() && y.is_finite());
+    let err = |e: String| Error::Plot {
+        path: path.to_path_buf(),
+        reason: e,
+    };
+    let points = series
+        .iter()
+        .flat_map(|s| s.points.iter())
+        .filter(|(x, y)| x.is_finite() && y.is_finite());
     let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
     for &(x, y) in points {
         (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
@@ -67,32 +73,57 @@ pub fn plot_series(path: &Path, title: &str, series: &[Series], size_px: (u32, u
     let pad = ((y1 - y0).abs() * 0.05).max(1e-6);
     let with_text = font_available();
     // Drawn to a temporary file and renamed, so a reader never sees half a picture.
-    let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let tmp = path.with_file_name(format!(".{stem}.tmp-{}.png", std::process::id()));
     {
-    let root = BitMapBackend::new(&tmp, size_px).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
-    let mut builder = ChartBuilder::on(&root);
-    builder.margin(12);
-    if with_text {
-        builder.caption(title, ("sans-serif", 22)).x_label_area_size(36).y_label_area_size(56);
-    }
-    let mut chart = builder.build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad)).map_err(|e| err(e.to_string()))?;
-    if with_text {
-        chart.configure_mesh().x_desc("step").y_desc("loss").draw().map_err(|e| err(e.to_string()))?;
-    }
-    for (i, s) in series.iter().enumerate() {
-        let color = COLORS[i % COLORS.len()];
-        let line = LineSeries::new(s.points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()), color);
-        let drawn = chart.draw_series(line).map_err(|e| err(e.to_string()))?;
+        let root = BitMapBackend::new(&tmp, size_px).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+        let mut builder = ChartBuilder::on(&root);
+        builder.margin(12);
         if with_text {
-            drawn.label(s.name.clone()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], color));
+            builder
+                .caption(title, ("sans-serif", 22))
+                .x_label_area_size(36)
+                .y_label_area_size(56);
         }
-    }
-    if with_text {
-        chart.configure_series_labels().border_style(BLACK).draw().map_err(|e| err(e.to_string()))?;
-    }
-    root.present().map_err(|e| err(e.to_string()))?;
+        let mut chart = builder
+            .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
+            .map_err(|e| err(e.to_string()))?;
+        if with_text {
+            chart
+                .configure_mesh()
+                .x_desc("step")
+                .y_desc("loss")
+                .draw()
+                .map_err(|e| err(e.to_string()))?;
+        }
+        for (i, s) in series.iter().enumerate() {
+            let color = COLORS[i % COLORS.len()];
+            let line = LineSeries::new(
+                s.points
+                    .iter()
+                    .copied()
+                    .filter(|(x, y)| x.is_finite() && y.is_finite()),
+                color,
+            );
+            let drawn = chart.draw_series(line).map_err(|e| err(e.to_string()))?;
+            if with_text {
+                drawn
+                    .label(s.name.clone())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], color));
+            }
+        }
+        if with_text {
+            chart
+                .configure_series_labels()
+                .border_style(BLACK)
+                .draw()
+                .map_err(|e| err(e.to_string()))?;
+        }
+        root.present().map_err(|e| err(e.to_string()))?;
     }
     std::fs::rename(&tmp, path).map_err(|e| err(e.to_string()))?;
     Ok(())

@@ -27,7 +27,9 @@ impl RunDir {
     /// Creates (or reopens) the folder `root`.
     pub fn create(root: &Path) -> Result<Self> {
         fs::create_dir_all(root.join("checkpoints")).map_err(io_err("create folder", root))?;
-        Ok(Self { root: root.to_path_buf() })
+        Ok(Self {
+            root: root.to_path_buf(),
+        })
     }
 
     /// The folder.
@@ -53,8 +55,10 @@ impl RunDir {
     /// Writes the resolved config as TOML (atomically).
     pub fn write_config<C: Serialize>(&self, config: &C) -> Result<()> {
         let path = self.config_path();
-        let text = toml::to_string_pretty(config)
-            .map_err(|e| Error::BadConfig { path: path.clone(), reason: e.to_string() })?;
+        let text = toml::to_string_pretty(config).map_err(|e| Error::BadConfig {
+            path: path.clone(),
+            reason: e.to_string(),
+        })?;
         write_atomic(&path, text.as_bytes())
     }
 
@@ -62,7 +66,10 @@ impl RunDir {
     pub fn read_config<C: DeserializeOwned>(&self) -> Result<C> {
         let path = self.config_path();
         let text = fs::read_to_string(&path).map_err(io_err("read", &path))?;
-        toml::from_str(&text).map_err(|e| Error::BadConfig { path, reason: e.to_string() })
+        toml::from_str(&text).map_err(|e| Error::BadConfig {
+            path,
+            reason: e.to_string(),
+        })
     }
 
     /// Opens the metrics log for appending. On resume, lines for steps after `keep_up_to_step` (written after
@@ -72,7 +79,11 @@ impl RunDir {
         if let Some(last) = keep_up_to_step {
             truncate_after_step(&path, last)?;
         }
-        let file = OpenOptions::new().create(true).append(true).open(&path).map_err(io_err("open", &path))?;
+        let file = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(io_err("open", &path))?;
         Ok(MetricsLog { path, file })
     }
 }
@@ -82,7 +93,9 @@ fn truncate_after_step(path: &Path, last: u64) -> Result<()> {
     let mut kept = String::new();
     for line in BufReader::new(file).lines() {
         let line = line.map_err(io_err("read", path))?;
-        let step = serde_json::from_str::<serde_json::Value>(&line).ok().and_then(|v| v.get("step")?.as_u64());
+        let step = serde_json::from_str::<serde_json::Value>(&line)
+            .ok()
+            .and_then(|v| v.get("step")?.as_u64());
         if step.is_none_or(|s| s <= last) {
             kept.push_str(&line);
             kept.push('\n');
@@ -101,10 +114,14 @@ pub struct MetricsLog {
 impl MetricsLog {
     /// Appends one record (serialised as one JSON line).
     pub fn append<R: Serialize>(&mut self, record: &R) -> Result<()> {
-        let mut line = serde_json::to_string(record)
-            .map_err(|e| Error::BadConfig { path: self.path.clone(), reason: e.to_string() })?;
+        let mut line = serde_json::to_string(record).map_err(|e| Error::BadConfig {
+            path: self.path.clone(),
+            reason: e.to_string(),
+        })?;
         line.push('\n');
-        self.file.write_all(line.as_bytes()).map_err(io_err("append", &self.path))?;
+        self.file
+            .write_all(line.as_bytes())
+            .map_err(io_err("append", &self.path))?;
         self.file.flush().map_err(io_err("flush", &self.path))
     }
 
@@ -115,8 +132,10 @@ impl MetricsLog {
             .lines()
             .map(|line| {
                 let line = line.map_err(io_err("read", path))?;
-                serde_json::from_str(&line)
-                    .map_err(|e| Error::BadConfig { path: path.to_path_buf(), reason: e.to_string() })
+                serde_json::from_str(&line).map_err(|e| Error::BadConfig {
+                    path: path.to_path_buf(),
+                    reason: e.to_string(),
+                })
             })
             .collect()
     }

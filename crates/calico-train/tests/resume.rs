@@ -27,7 +27,8 @@ fn setup() -> Setup {
     for (_, var) in calico_train::named_vars(&varmap) {
         let n = var.as_tensor().elem_count();
         let values: Vec<f32> = (0..n).map(|_| rng.random_range(-0.5..0.5)).collect();
-        var.set(&Tensor::from_vec(values, var.as_tensor().shape(), &device).unwrap()).unwrap();
+        var.set(&Tensor::from_vec(values, var.as_tensor().shape(), &device).unwrap())
+            .unwrap();
     }
     Setup { varmap, model }
 }
@@ -38,9 +39,18 @@ fn train_step(s: &Setup, opt: &mut AdamW, rng: &mut ChaCha8Rng, total: u64) {
     let xs: Vec<f32> = (0..16 * 4).map(|_| rng.random_range(-1.0..1.0)).collect();
     let x = Tensor::from_vec(xs, (16, 4), &device).unwrap();
     let y = x.sum_keepdim(1).unwrap();
-    let loss = (s.model.forward(&x).unwrap() - y).unwrap().sqr().unwrap().mean_all().unwrap();
+    let loss = (s.model.forward(&x).unwrap() - y)
+        .unwrap()
+        .sqr()
+        .unwrap()
+        .mean_all()
+        .unwrap();
     let grads = loss.backward().unwrap();
-    let schedule = CosineSchedule { warmup_steps: 3, warmup_ratio: 1.0 / 3.0, min_ratio: 1e-3 };
+    let schedule = CosineSchedule {
+        warmup_steps: 3,
+        warmup_ratio: 1.0 / 3.0,
+        min_ratio: 1e-3,
+    };
     let lr = opt.config().lr * schedule.factor(opt.step_count(), total);
     opt.step(&grads, lr).unwrap();
 }
@@ -54,7 +64,10 @@ fn weights(varmap: &VarMap) -> Vec<f32> {
 
 #[test]
 fn k_steps_stop_resume_k_steps_equals_2k_steps() {
-    let cfg = AdamWConfig { lr: 1e-2, ..AdamWConfig::calico_pretrain() };
+    let cfg = AdamWConfig {
+        lr: 1e-2,
+        ..AdamWConfig::calico_pretrain()
+    };
     let k = 6;
     // Uninterrupted.
     let s = setup();
@@ -74,7 +87,12 @@ fn k_steps_stop_resume_k_steps_equals_2k_steps() {
     for _ in 0..k {
         train_step(&s1, &mut opt1, &mut rng1, 2 * k);
     }
-    let meta = CheckpointMeta { step: k, epoch: 0, rng: RngState::of(&rng1), extra: serde_json::json!({}) };
+    let meta = CheckpointMeta {
+        step: k,
+        epoch: 0,
+        rng: RngState::of(&rng1),
+        extra: serde_json::json!({}),
+    };
     save_checkpoint(&run.checkpoint_path("last"), &s1.varmap, Some(&opt1), &meta).unwrap();
     drop((s1, opt1, rng1));
 
@@ -89,7 +107,10 @@ fn k_steps_stop_resume_k_steps_equals_2k_steps() {
         train_step(&s2, &mut opt2, &mut rng2, 2 * k);
     }
     let resumed = weights(&s2.varmap);
-    assert_eq!(straight, resumed, "resumed weights differ from the uninterrupted run");
+    assert_eq!(
+        straight, resumed,
+        "resumed weights differ from the uninterrupted run"
+    );
     assert_ne!(straight, weights(&setup().varmap), "training changed nothing");
 }
 
@@ -99,13 +120,25 @@ fn a_checkpoint_for_another_model_is_refused_with_the_file_named() {
     let path = dir.path().join("other.safetensors");
     let device = Device::Cpu;
     let other = VarMap::new();
-    let _ = candle_nn::linear(3, 3, VarBuilder::from_varmap(&other, DType::F32, &device).pp("fc1")).unwrap();
-    let meta =
-        CheckpointMeta { step: 1, epoch: 0, rng: RngState::of(&ChaCha8Rng::seed_from_u64(0)), extra: serde_json::json!(null) };
+    let _ = candle_nn::linear(
+        3,
+        3,
+        VarBuilder::from_varmap(&other, DType::F32, &device).pp("fc1"),
+    )
+    .unwrap();
+    let meta = CheckpointMeta {
+        step: 1,
+        epoch: 0,
+        rng: RngState::of(&ChaCha8Rng::seed_from_u64(0)),
+        extra: serde_json::json!(null),
+    };
     save_checkpoint(&path, &other, None, &meta).unwrap();
     let ckpt = LoadedCheckpoint::read(&path, &device).unwrap();
     let err = ckpt.restore_model(&setup().varmap).unwrap_err().to_string();
-    assert!(err.contains("other.safetensors") && err.contains("shape"), "{err}");
+    assert!(
+        err.contains("other.safetensors") && err.contains("shape"),
+        "{err}"
+    );
     std::fs::write(&path, b"not a safetensors file").unwrap();
     let err = LoadedCheckpoint::read(&path, &device).unwrap_err().to_string();
     assert!(err.contains("other.safetensors"), "{err}");
@@ -117,7 +150,8 @@ fn metrics_log_drops_lines_past_the_checkpoint_on_resume() {
     let run = RunDir::create(dir.path()).unwrap();
     let mut log = run.metrics_log(None).unwrap();
     for step in 1..=5u64 {
-        log.append(&serde_json::json!({"step": step, "loss": 1.0 / step as f64})).unwrap();
+        log.append(&serde_json::json!({"step": step, "loss": 1.0 / step as f64}))
+            .unwrap();
     }
     drop(log);
     let mut log = run.metrics_log(Some(3)).unwrap();
