@@ -6,6 +6,20 @@ pub enum Error {
     /// An argument or configuration value is out of its documented range.
     #[error("invalid argument: {0}")]
     InvalidArgument(String),
+    /// A tensor operation failed inside candle.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    /// A grid, box or camera computation failed in calico-geometry.
+    #[error(transparent)]
+    Geometry(#[from] calico_geometry::Error),
+    /// Reading or writing a weights file failed.
+    #[error("weights file {path}: {source}")]
+    Io {
+        /// The file that could not be read or written.
+        path: std::path::PathBuf,
+        /// The underlying I/O error.
+        source: std::io::Error,
+    },
 }
 
 /// `Result` with calico-models's [`Error`].

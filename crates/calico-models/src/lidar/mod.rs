@@ -1,1 +1,259 @@
-//! Module lidar (being written; see docs/architecture.md).
+//! The LiDAR BEV encoder: PointPillars pillarisation + PillarFeatureNet + scatter, then a SECOND
+//! backbone and SECONDFPN neck (BEVFusion `configs/nuscenes/det/.../lidar/pointpillars.yaml`).
+//!
+//! The encoder output is the LiDAR BEV map that PRC contrasts (spec §2.3, §11 choice 10): in the
+//! nuScenes preset 384 channels on a 128×128 grid of 0.8 m cells.
+//!
+//! Deliberate deviation from BEVFusion: the PillarFeatureNet runs on the real points only and
+//! reduces each pillar with a segment max ([`segment_max`]), as mmdet3d's dynamic pillar encoder,
+//! instead of on pillars zero-padded to `max_points_per_pillar`. The result is the same max, the
+//! batch-norm statistics are no longer diluted by padded zeros, and the work drops by the padding
+//! factor (3.9× on the tiny preset's synthetic sweep: 32 425 points in 7 880 pillars × 16 slots).
+//!
+//! Parameter paths (under `encoders.lidar`):
+//! - `backbone.pts_voxel_encoder.pfn_layers.{i}.{linear,norm}`: exactly BEVFusion's keys;
+//! - `neck.backbone.blocks.*` and `neck.neck.deblocks.*`: the SECOND + SECONDFPN that BEVFusion's
+//!   LiDAR-only PointPillars config keeps as `decoder.backbone.*` / `decoder.neck.*`; a BEVFusion
+//!   checkpoint loads after renaming the prefix `decoder.` → `encoders.lidar.neck.`.
+
+mod conv_gemm;
+mod fused_bn;
+mod pillar_net;
+mod pillarize;
+mod second;
+mod segment_max;
+
+pub use conv_gemm::Conv2dGemm;
+pub use fused_bn::BatchNormRelu;
+pub use pillar_net::{PillarFeatureNet, PillarFeatureNetConfig, scatter_to_bev};
+pub use pillarize::{DECORATED_DIMS, POINT_DIMS, PillarBatch, PillarConfig, Pillars, pillarize};
+pub(crate) use second::ConvBnRelu;
+pub use second::{Second, SecondConfig, SecondFpn, SecondFpnConfig};
+pub use segment_max::segment_max;
+
+use candle_core::{Device, Tensor};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+
+use crate::{Error, Result};
+
+/// SECOND backbone + SECONDFPN neck applied to a BEV map.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BevBackboneConfig {
+    /// The strided 2-D backbone.
+    pub backbone: SecondConfig,
+    /// The neck that brings every stage to one resolution.
+    pub neck: SecondFpnConfig,
+}
+
+impl BevBackboneConfig {
+    /// Stride of the output relative to the input (from the first stage and its upsampling).
+    pub fn output_stride(&self) -> Result<f32> {
+        let s0 = *self
+            .backbone
+            .layer_strides
+            .first()
+            .ok_or_else(|| Error::InvalidArgument("bev backbone: no stage".into()))? as f32;
+        let u0 = *self
+            .neck
+            .upsample_strides
+            .first()
+            .ok_or_else(|| Error::InvalidArgument("bev backbone: no neck stage".into()))?;
+        Ok(s0 / u0)
+    }
+}
+
+/// SECOND + SECONDFPN as one module.
+#[derive(Debug, Clone)]
+pub struct BevBackbone {
+    backbone: Second,
+    neck: SecondFpn,
+}
+
+impl BevBackbone {
+    /// Builds `backbone.*` and `neck.*` under `vb`.
+    pub fn new(cfg: &BevBackboneConfig, vb: VarBuilder) -> Result<Self> {
+        if cfg.backbone.out_channels != cfg.neck.in_channels {
+            return Err(Error::InvalidArgument(format!(
+                "bev backbone: neck in_channels {:?} != backbone out_channels {:?}",
+                cfg.neck.in_channels, cfg.backbone.out_channels
+            )));
+        }
+        Ok(Self {
+            backbone: Second::new(&cfg.backbone, vb.pp("backbone"))?,
+            neck: SecondFpn::new(&cfg.neck, vb.pp("neck"))?,
+        })
+    }
+
+    /// # Shapes
+    /// - `x`: `(b, c_in, nx, ny)`
+    /// - output: `(b, Σ neck.out_channels, nx / stride, ny / stride)`
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let stages = self.backbone.forward_t(x, train)?;
+        self.neck.forward_t(&stages, train)
+    }
+}
+
+/// LiDAR encoder configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LidarEncoderConfig {
+    /// Pillar grid and capacities.
+    pub voxelize: PillarConfig,
+    /// PillarFeatureNet widths.
+    pub pillar_net: PillarFeatureNetConfig,
+    /// SECOND + SECONDFPN on the pseudo-image; `None` returns the raw pseudo-image.
+    pub bev_backbone: Option<BevBackboneConfig>,
+}
+
+impl LidarEncoderConfig {
+    /// BEVFusion PointPillars: 512×512 @ 0.2 m pseudo-image (64 ch) → SECOND [64, 128, 256]
+    /// layers [3, 5, 5] strides [2, 2, 2] → FPN [128; 3] upsample [0.5, 1, 2] → 384 ch @ 128×128.
+    pub fn nuscenes() -> Self {
+        Self {
+            voxelize: PillarConfig::nuscenes(),
+            pillar_net: PillarFeatureNetConfig::nuscenes(),
+            bev_backbone: Some(BevBackboneConfig {
+                backbone: SecondConfig::pointpillars(),
+                neck: SecondFpnConfig::pointpillars(),
+            }),
+        }
+    }
+
+    /// Small preset: 128×128 @ 0.8 m pseudo-image (32 ch) → SECOND [32, 64, 64] layers [1, 1, 1]
+    /// strides [1, 2, 2] → FPN [32; 3] upsample [1, 2, 4] → 96 ch @ 128×128 (0.8 m).
+    pub fn tiny() -> Self {
+        Self {
+            voxelize: PillarConfig::tiny(),
+            pillar_net: PillarFeatureNetConfig::tiny(),
+            bev_backbone: Some(BevBackboneConfig {
+                backbone: SecondConfig {
+                    in_channels: 32,
+                    out_channels: vec![32, 64, 64],
+                    layer_nums: vec![1, 1, 1],
+                    layer_strides: vec![1, 2, 2],
+                },
+                neck: SecondFpnConfig {
+                    in_channels: vec![32, 64, 64],
+                    out_channels: vec![32, 32, 32],
+                    upsample_strides: vec![1.0, 2.0, 4.0],
+                },
+            }),
+        }
+    }
+
+    /// Channels of the encoder output.
+    pub fn out_channels(&self) -> usize {
+        match &self.bev_backbone {
+            Some(b) => b.neck.total_out_channels(),
+            None => self.pillar_net.out_channels(),
+        }
+    }
+
+    /// Output BEV grid: `(x_range_m, y_range_m, cell_m, nx, ny)`.
+    pub fn out_grid(&self) -> Result<OutGrid> {
+        let stride = match &self.bev_backbone {
+            Some(b) => b.output_stride()?,
+            None => 1.0,
+        };
+        let v = &self.voxelize;
+        let (nx, ny) = v.grid_dims();
+        let nx = (nx as f32 / stride).round() as usize;
+        let ny = (ny as f32 / stride).round() as usize;
+        Ok(OutGrid {
+            x_range_m: v.x_range_m,
+            y_range_m: v.y_range_m,
+            cell_m: v.pillar_m * stride,
+            nx,
+            ny,
+        })
+    }
+}
+
+/// A BEV grid description (range, cell size and size in cells) of a feature map.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OutGrid {
+    /// x range in metres.
+    pub x_range_m: [f32; 2],
+    /// y range in metres.
+    pub y_range_m: [f32; 2],
+    /// Cell edge in metres.
+    pub cell_m: f32,
+    /// Cells along x (first spatial axis).
+    pub nx: usize,
+    /// Cells along y (second spatial axis).
+    pub ny: usize,
+}
+
+/// The LiDAR BEV encoder (`encoders.lidar` in BEVFusion).
+#[derive(Debug, Clone)]
+pub struct LidarEncoder {
+    cfg: LidarEncoderConfig,
+    pillar_net: PillarFeatureNet,
+    bev_backbone: Option<BevBackbone>,
+}
+
+impl LidarEncoder {
+    /// Builds the encoder under `vb` (normally `encoders.lidar`).
+    pub fn new(cfg: &LidarEncoderConfig, vb: VarBuilder) -> Result<Self> {
+        cfg.voxelize.validate()?;
+        let pillar_net = PillarFeatureNet::new(&cfg.pillar_net, vb.pp("backbone").pp("pts_voxel_encoder"))?;
+        let bev_backbone = match &cfg.bev_backbone {
+            Some(b) => {
+                if b.backbone.in_channels != cfg.pillar_net.out_channels() {
+                    return Err(Error::InvalidArgument(format!(
+                        "lidar encoder: backbone in_channels {} != pillar net out {}",
+                        b.backbone.in_channels,
+                        cfg.pillar_net.out_channels()
+                    )));
+                }
+                Some(BevBackbone::new(b, vb.pp("neck"))?)
+            }
+            None => None,
+        };
+        Ok(Self {
+            cfg: cfg.clone(),
+            pillar_net,
+            bev_backbone,
+        })
+    }
+
+    /// The configuration the encoder was built with.
+    pub fn config(&self) -> &LidarEncoderConfig {
+        &self.cfg
+    }
+
+    /// Pillarises a batch of point clouds (x, y, z, intensity, time lag) on the CPU.
+    pub fn pillarize(&self, batch: &[&[[f32; POINT_DIMS]]], dev: &Device) -> Result<PillarBatch> {
+        PillarBatch::new(&self.cfg.voxelize, batch, dev)
+    }
+
+    /// The dense pseudo-image before the SECOND backbone.
+    ///
+    /// # Shapes
+    /// - output: `(b, c_pfn, nx, ny)`
+    pub fn pseudo_image(&self, pillars: &PillarBatch, train: bool) -> Result<Tensor> {
+        let feats = self.pillar_net.forward_t(pillars, train)?; // (p, c)
+        scatter_to_bev(&feats, pillars) // (b, c, nx, ny)
+    }
+
+    /// Encodes pillarised points into the LiDAR BEV map.
+    ///
+    /// # Shapes
+    /// - output: `(b, out_channels, out_grid.nx, out_grid.ny)`
+    pub fn forward_t(&self, pillars: &PillarBatch, train: bool) -> Result<Tensor> {
+        let x = self.pseudo_image(pillars, train)?;
+        match &self.bev_backbone {
+            Some(b) => b.forward_t(&x, train),
+            None => Ok(x),
+        }
+    }
+
+    /// Convenience: pillarise then encode.
+    pub fn encode_points(&self, batch: &[&[[f32; POINT_DIMS]]], dev: &Device, train: bool) -> Result<Tensor> {
+        let pillars = self.pillarize(batch, dev)?;
+        self.forward_t(&pillars, train)
+    }
+}

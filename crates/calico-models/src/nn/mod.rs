@@ -1,1 +1,42 @@
-//! Module nn (being written; see docs/architecture.md).
+//! Differentiable building blocks that candle 0.11 lacks or ships without a backward pass.
+//!
+//! candle-nn's fused `layer_norm`, `softmax_last_dim`, `rms_norm` and `sdpa` train with **no
+//! gradient and no error**; `max_pool2d` with kernel != stride and `upsample_bilinear2d` have no
+//! backward (see `docs/candle-notes.md` §1.1). Everything here has a backward pass and a test
+//! against finite differences or known values:
+//!
+//! * [`LayerNorm`] and [`softmax`]: last-dimension custom ops with their own backward on the CPU
+//!   (one pass per row, parallel over rows), composed from primitive ops elsewhere.
+//! * [`upsample_bilinear2d`]: PyTorch's `F.interpolate(mode="bilinear", align_corners=False)`, as two
+//!   matmuls with constant interpolation matrices (so it is multi-threaded through gemm).
+//! * [`max_pool2d`]: padded max pooling (the ResNet stem's 3x3/2, pad 1) as a custom op whose
+//!   backward routes the gradient to the first maximum, as PyTorch does.
+//! * [`BatchNorm2d`]: PyTorch `BatchNorm2d` semantics; training on the CPU is one fused custom op
+//!   (optionally with the ReLU) with its own backward, elsewhere candle-nn's batch norm.
+//! * [`DropPath`]: seeded stochastic depth.
+//! * [`Conv2d`]: candle-nn's parameters; on the CPU `im2col` + one GEMM per image with a `col2im`
+//!   backward (faster than candle's tiled conv and direct-loop `conv_transpose2d` gradient, and
+//!   free of candle's strided-conv backward bug on mixed-parity sizes).
+//! * [`ConvModule`]: mmcv's conv + BN + ReLU block, with mmcv's parameter names.
+//! * [`vars_without_gradient`]: the guard every module test uses.
+
+mod batch_norm;
+mod batch_norm_op;
+mod conv;
+mod conv_op;
+mod drop_path;
+mod grad;
+mod layer_norm;
+mod pool;
+mod rowwise;
+mod softmax;
+mod upsample;
+
+pub use batch_norm::{BatchNorm2d, BatchNormConfig};
+pub use conv::{Conv2d, ConvModule};
+pub use drop_path::DropPath;
+pub use grad::{is_running_stat, vars_without_gradient};
+pub use layer_norm::LayerNorm;
+pub use pool::max_pool2d;
+pub use softmax::softmax;
+pub use upsample::{bilinear_matrix, upsample_bilinear2d};

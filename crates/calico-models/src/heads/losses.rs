@@ -1,0 +1,111 @@
+//! Losses of the detection and segmentation heads, built from primitive candle ops so that every
+//! one has a gradient: Gaussian focal (CenterNet, Zhou et al. 2019), sigmoid focal (Lin et al.,
+//! "Focal Loss for Dense Object Detection", ICCV 2017) and weighted L1.
+
+use candle_core::{Tensor, Var};
+
+use crate::Result;
+
+/// `log(sigmoid(x))` and `log(1 - sigmoid(x))`, numerically stable: `-softplus(∓x)`.
+fn log_sigmoids(logits: &Tensor) -> Result<(Tensor, Tensor)> {
+    // softplus(x) = relu(x) + log(1 + exp(-|x|))
+    let tail = (logits.abs()?.neg()?.exp()? + 1.0)?.log()?;
+    let log_p = (logits.neg()?.relu()? + &tail)?.neg()?;
+    let log_1mp = (logits.relu()? + &tail)?.neg()?;
+    Ok((log_p, log_1mp))
+}
+
+/// Gaussian focal loss of CenterNet / mmdet3d `GaussianFocalLoss` (α = 2, γ = 4), summed.
+///
+/// `pos = target == 1` (a Gaussian peak), `loss = -Σ [pos·(1-p)^α·log p + (1-t)^γ·p^α·log(1-p)]`.
+/// The caller divides by `max(num_pos, 1)`, as mmdet3d's `avg_factor`. Probabilities are clamped to
+/// `[1e-4, 1 - 1e-4]` as mmdet3d's `clip_sigmoid`.
+///
+/// # Shapes
+/// - `logits`, `target`: any shape, equal; output: scalar
+pub fn gaussian_focal_loss_sum(logits: &Tensor, target: &Tensor) -> Result<Tensor> {
+    let p = candle_nn::ops::sigmoid(logits)?.clamp(1e-4f32, 1.0 - 1e-4)?;
+    let pos = target.ge(1.0 - 1e-6)?.to_dtype(logits.dtype())?;
+    let neg_w = (1.0 - target)?.powf(4.0)?;
+    let one_m_p = (1.0 - &p)?;
+    let pos_loss = (p.log()? * one_m_p.sqr()? * pos)?;
+    let neg_loss = (one_m_p.log()? * p.sqr()? * neg_w)?;
+    Ok((pos_loss + neg_loss)?.sum_all()?.neg()?)
+}
+
+/// Sigmoid focal loss, summed over all elements.
+///
+/// `loss = -Σ [t·α·(1-p)^γ·log p + (1-t)·(1-α)·p^γ·log(1-p)]`; with `alpha = None` both terms have
+/// weight 1 (BEVFusion's map head: γ = 2, no α).
+///
+/// # Shapes
+/// - `logits`, `target`: any shape, equal, `target` in `[0, 1]`; output: scalar
+pub fn sigmoid_focal_loss_sum(
+    logits: &Tensor,
+    target: &Tensor,
+    gamma: f32,
+    alpha: Option<f32>,
+) -> Result<Tensor> {
+    let p = candle_nn::ops::sigmoid(logits)?;
+    let (log_p, log_1mp) = log_sigmoids(logits)?;
+    let one_m_p = (1.0 - &p)?;
+    let (a_pos, a_neg) = match alpha {
+        Some(a) => (a as f64, 1.0 - a as f64),
+        None => (1.0, 1.0),
+    };
+    let pos = ((target * one_m_p.powf(gamma as f64)?)? * log_p)?.affine(a_pos, 0.0)?;
+    let neg = (((1.0 - target)? * p.powf(gamma as f64)?)? * log_1mp)?.affine(a_neg, 0.0)?;
+    Ok((pos + neg)?.sum_all()?.neg()?)
+}
+
+/// Weighted L1: `Σ w·|pred - target|`.
+///
+/// # Shapes
+/// - `pred`, `target`: `(.., k)`; `weight` broadcastable to them; output: scalar
+pub fn weighted_l1_sum(pred: &Tensor, target: &Tensor, weight: &Tensor) -> Result<Tensor> {
+    Ok((pred - target)?.abs()?.broadcast_mul(weight)?.sum_all()?)
+}
+
+/// Sum of the squared gradient norms of `vars` (for clipping and tests).
+pub fn grad_norm(grads: &candle_core::backprop::GradStore, vars: &[Var]) -> Result<f32> {
+    let mut total = 0f32;
+    for v in vars {
+        if let Some(g) = grads.get(v.as_tensor()) {
+            total += g.sqr()?.sum_all()?.to_scalar::<f32>()?;
+        }
+    }
+    Ok(total.sqrt())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    fn t(v: &[f32]) -> Tensor {
+        Tensor::new(v, &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn gaussian_focal_reference_values() -> Result<()> {
+        // Hand computation: x = 0 → p = 0.5. pos (t=1): -(0.25·ln 0.5) = 0.173287;
+        // neg with t = 0.5: -(0.5^4 · 0.25 · ln 0.5) = 0.0108304.
+        let l = gaussian_focal_loss_sum(&t(&[0.0, 0.0]), &t(&[1.0, 0.5]))?.to_scalar::<f32>()?;
+        assert!((l - (0.173_287 + 0.010_830_4)).abs() < 1e-5, "{l}");
+        Ok(())
+    }
+
+    #[test]
+    fn sigmoid_focal_reference_values() -> Result<()> {
+        // x = 2, t = 1, γ = 2, α = 0.25: p = 0.880797; 0.25·(0.119203)^2·(-ln p) = 0.000450891.
+        let l = sigmoid_focal_loss_sum(&t(&[2.0]), &t(&[1.0]), 2.0, Some(0.25))?.to_scalar::<f32>()?;
+        assert!((l - 4.508_91e-4).abs() < 1e-7, "{l}");
+        // x = 2, t = 0, no α: p^2·(-ln(1-p)) = 0.775803·2.126928 = 1.650079.
+        let l = sigmoid_focal_loss_sum(&t(&[2.0]), &t(&[0.0]), 2.0, None)?.to_scalar::<f32>()?;
+        assert!((l - 1.650_08).abs() < 1e-4, "{l}");
+        // Stable at large logits.
+        let l = sigmoid_focal_loss_sum(&t(&[80.0, -80.0]), &t(&[1.0, 0.0]), 2.0, None)?.to_scalar::<f32>()?;
+        assert!(l.is_finite() && l < 1e-6);
+        Ok(())
+    }
+}

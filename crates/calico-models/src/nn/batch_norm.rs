@@ -1,0 +1,153 @@
+//! 2-D batch normalisation with train/eval modes (PyTorch `nn.BatchNorm2d`).
+//!
+//! On the CPU (f32) training runs as one fused custom op (`batch_norm_op.rs`), optionally with the
+//! following ReLU; evaluation and other devices use candle-nn's `BatchNorm`.
+//!
+//! candle-nn's `BatchNorm::forward_t(x, true)` normalises with the biased batch variance, lets the
+//! gradient flow through the batch mean and variance, and updates the running mean and the
+//! *unbiased* running variance with `running = (1 - momentum) * running + momentum * batch`, exactly
+//! as PyTorch does (checked in `tests/nn_blocks.rs`). This wrapper only fixes the config and the
+//! parameter names (`weight`, `bias`, `running_mean`, `running_var`). The running statistics are
+//! `Var`s in the `VarMap` (so they are saved with the weights) but never receive a gradient; see
+//! [`crate::nn::is_running_stat`].
+
+use std::sync::{Arc, Mutex};
+
+use candle_core::{DType, Tensor, Var};
+use candle_nn::{ModuleT, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+use super::batch_norm_op::{BatchNormOp, Stats};
+use crate::{Error, Result};
+
+/// Batch-norm hyper-parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BatchNormConfig {
+    /// Added to the variance before the square root.
+    pub eps: f64,
+    /// Weight of the batch statistic in the running average (PyTorch convention).
+    pub momentum: f64,
+}
+
+impl Default for BatchNormConfig {
+    /// PyTorch's defaults: eps 1e-5, momentum 0.1.
+    fn default() -> Self {
+        Self {
+            eps: 1e-5,
+            momentum: 0.1,
+        }
+    }
+}
+
+/// Batch normalisation over the channel axis of `(b, c, ..)` tensors.
+#[derive(Debug, Clone)]
+pub struct BatchNorm2d {
+    inner: candle_nn::BatchNorm,
+    weight: Tensor,
+    bias: Tensor,
+    running_mean: Var,
+    running_var: Var,
+    cfg: BatchNormConfig,
+}
+
+impl BatchNorm2d {
+    /// Creates the layer for `channels` channels under `vb`.
+    pub fn new(channels: usize, cfg: BatchNormConfig, vb: VarBuilder) -> Result<Self> {
+        let ccfg = candle_nn::BatchNormConfig {
+            eps: cfg.eps,
+            remove_mean: true,
+            affine: true,
+            momentum: cfg.momentum,
+        };
+        let inner = candle_nn::batch_norm(channels, ccfg, vb)?;
+        let (weight, bias) = inner
+            .weight_and_bias()
+            .map(|(w, b)| (w.clone(), b.clone()))
+            .ok_or_else(|| Error::InvalidArgument("batch norm: affine parameters missing".into()))?;
+        // Variables from a VarMap share storage with it, so `set` updates the saved statistics.
+        let running_mean = Var::from_tensor(inner.running_mean())?;
+        let running_var = Var::from_tensor(inner.running_var())?;
+        Ok(Self {
+            inner,
+            weight,
+            bias,
+            running_mean,
+            running_var,
+            cfg,
+        })
+    }
+
+    /// Normalises with batch statistics (and updates the running ones) when `train`, else with the
+    /// running statistics.
+    ///
+    /// # Shapes
+    /// `x: (b, c, ..)` -> same shape
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.forward_impl(x, train, false)
+    }
+
+    /// `relu(batch_norm(x))`, fused into one pass on the CPU in training.
+    ///
+    /// # Shapes
+    /// `x: (b, c, ..)` -> same shape
+    pub fn forward_relu_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.forward_impl(x, train, true)
+    }
+
+    fn forward_impl(&self, x: &Tensor, train: bool, relu: bool) -> Result<Tensor> {
+        let fused = train && x.device().is_cpu() && x.dtype() == DType::F32 && x.rank() >= 2;
+        if !fused {
+            let y = self.inner.forward_t(x, train)?;
+            return Ok(if relu { y.relu()? } else { y });
+        }
+        let stats = Arc::new(Mutex::new(None));
+        let op = BatchNormOp {
+            eps: self.cfg.eps,
+            relu,
+            stats: stats.clone(),
+        };
+        let y = x.contiguous()?.apply_op3(&self.weight, &self.bias, op)?;
+        let st = stats
+            .lock()
+            .map_err(|_| Error::InvalidArgument("batch norm stats poisoned".into()))?
+            .clone()
+            .ok_or_else(|| Error::InvalidArgument("batch norm: forward produced no statistics".into()))?;
+        self.update_running(&st)?;
+        Ok(y)
+    }
+
+    /// `running = (1 - momentum) * running + momentum * batch`, with the unbiased batch variance.
+    fn update_running(&self, st: &Stats) -> Result<()> {
+        let m = self.cfg.momentum;
+        let n = st.count as f64;
+        let unbias = if n > 1.0 { n / (n - 1.0) } else { 1.0 };
+        let dev = self.running_mean.device();
+        let mean = Tensor::from_vec(
+            st.mean.iter().map(|&v| v as f32).collect::<Vec<_>>(),
+            st.mean.len(),
+            dev,
+        )?;
+        let var = Tensor::from_vec(
+            st.var.iter().map(|&v| (v * unbias) as f32).collect::<Vec<_>>(),
+            st.var.len(),
+            dev,
+        )?;
+        let dtype = self.running_mean.dtype();
+        let rm = ((self.running_mean.as_tensor() * (1.0 - m))? + (mean.to_dtype(dtype)? * m)?)?;
+        let rv = ((self.running_var.as_tensor() * (1.0 - m))? + (var.to_dtype(dtype)? * m)?)?;
+        self.running_mean.set(&rm)?;
+        self.running_var.set(&rv)?;
+        Ok(())
+    }
+
+    /// The running mean (a `(c,)` tensor).
+    pub fn running_mean(&self) -> &Tensor {
+        self.running_mean.as_tensor()
+    }
+
+    /// The running variance (a `(c,)` tensor).
+    pub fn running_var(&self) -> &Tensor {
+        self.running_var.as_tensor()
+    }
+}

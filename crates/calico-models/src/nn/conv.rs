@@ -1,0 +1,122 @@
+//! Convolutions whose backward works for every input size, and mmcv's `ConvModule`.
+//!
+//! candle 0.11.1's conv2d backward derives the `conv_transpose2d` output padding from the input
+//! *height* and applies it to both axes, so a strided conv whose height and width leave different
+//! remainders (e.g. stride 2 on a 4x11 map) fails in backward with a shape mismatch. [`Conv2d`]
+//! zero-pads the input on the bottom or right until both remainders agree: the extra zeros fall
+//! where the implicit padding already was, so the output is unchanged and the backward succeeds.
+//! On the CPU, [`Conv2d::forward`] goes further: the conv is `im2col` + one large GEMM per image,
+//! with a `col2im` backward, instead of candle's tiled conv and direct-loop `conv_transpose2d`
+//! input gradient (see `conv_op.rs`).
+
+use candle_core::{DType, Module, Tensor};
+
+use super::conv_op::conv2d_im2col;
+use candle_nn::{Conv2dConfig, VarBuilder};
+
+use super::{BatchNorm2d, BatchNormConfig};
+use crate::Result;
+
+/// A 2-D convolution (candle-nn's parameters and names) with the backward fix described above.
+#[derive(Debug, Clone)]
+pub struct Conv2d {
+    inner: candle_nn::Conv2d,
+    kernel: [usize; 2],
+}
+
+impl Conv2d {
+    /// A `kernel x kernel` conv with bias (`weight`, `bias` under `vb`).
+    pub fn new(c_in: usize, c_out: usize, kernel: usize, cfg: Conv2dConfig, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            inner: candle_nn::conv2d(c_in, c_out, kernel, cfg, vb)?,
+            kernel: [kernel; 2],
+        })
+    }
+
+    /// A `kernel x kernel` conv without bias (`weight` under `vb`).
+    pub fn new_no_bias(
+        c_in: usize,
+        c_out: usize,
+        kernel: usize,
+        cfg: Conv2dConfig,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        Ok(Self {
+            inner: candle_nn::conv2d_no_bias(c_in, c_out, kernel, cfg, vb)?,
+            kernel: [kernel; 2],
+        })
+    }
+
+    /// The wrapped candle-nn conv.
+    pub fn inner(&self) -> &candle_nn::Conv2d {
+        &self.inner
+    }
+
+    /// # Shapes
+    /// `x: (b, c_in, h, w)` -> `(b, c_out, (h + 2p - d(k-1) - 1)/s + 1, ..)`
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let cfg = self.inner.config();
+        let fast = x.device().is_cpu()
+            && matches!(x.dtype(), DType::F32 | DType::F64)
+            && cfg.dilation == 1
+            && cfg.groups == 1
+            && cfg.padding < self.kernel[0];
+        if fast {
+            let y = conv2d_im2col(x, self.inner.weight(), cfg.stride, cfg.padding)?;
+            return Ok(match self.inner.bias() {
+                Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?)?,
+                None => y,
+            });
+        }
+        self.forward_candle(x)
+    }
+
+    /// candle's conv2d path (with the parity fix); used off the CPU and for dilated/grouped convs.
+    pub fn forward_candle(&self, x: &Tensor) -> Result<Tensor> {
+        let cfg = self.inner.config();
+        if cfg.stride > 1 {
+            let (_, _, h, w) = x.dims4()?;
+            let rem = |len: usize, k: usize| {
+                (len + 2 * cfg.padding).saturating_sub(cfg.dilation * (k - 1) + 1) % cfg.stride
+            };
+            let (rh, rw) = (rem(h, self.kernel[0]), rem(w, self.kernel[1]));
+            if rh > rw {
+                return Ok(self.inner.forward(&x.pad_with_zeros(3, 0, rh - rw)?)?);
+            }
+            if rw > rh {
+                return Ok(self.inner.forward(&x.pad_with_zeros(2, 0, rw - rh)?)?);
+            }
+        }
+        Ok(self.inner.forward(x)?)
+    }
+}
+
+/// mmcv's `ConvModule`: `conv` (`conv.weight`, no bias) -> `bn` -> ReLU.
+#[derive(Debug, Clone)]
+pub struct ConvModule {
+    conv: Conv2d,
+    bn: BatchNorm2d,
+}
+
+impl ConvModule {
+    /// A `kernel x kernel` conv from `c_in` to `c_out` with `conv_cfg`'s stride and padding.
+    pub fn new(
+        c_in: usize,
+        c_out: usize,
+        kernel: usize,
+        conv_cfg: Conv2dConfig,
+        bn_cfg: BatchNormConfig,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let conv = Conv2d::new_no_bias(c_in, c_out, kernel, conv_cfg, vb.pp("conv"))?;
+        let bn = BatchNorm2d::new(c_out, bn_cfg, vb.pp("bn"))?;
+        Ok(Self { conv, bn })
+    }
+
+    /// # Shapes
+    /// `x: (b, c_in, h, w)` -> `(b, c_out, h', w')`
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let y = self.conv.forward(x)?;
+        self.bn.forward_relu_t(&y, train)
+    }
+}
