@@ -6,6 +6,7 @@
 //! arguments, reports progress and prints results.
 
 mod cluster;
+mod eval;
 mod info;
 mod pool;
 mod pretrain;
@@ -34,6 +35,8 @@ enum Command {
     Cluster(cluster::Args),
     /// Semantic pooling for every keyframe of a dataset, cached on disk.
     Pool(pool::Args),
+    /// nuScenes detection metrics of a results file (equal to nuscenes-devkit), as one JSON object.
+    Eval(eval::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -44,5 +47,6 @@ fn main() -> anyhow::Result<()> {
         Command::Info(args) => info::run(args),
         Command::Cluster(args) => cluster::run(args),
         Command::Pool(args) => pool::run(args),
+        Command::Eval(args) => eval::run(args),
     }
 }
