@@ -1,10 +1,139 @@
-//! `cargo xtask synth` (not wired yet).
+//! `cargo xtask synth`: write the procedural driving world (calico-sim) as a genuine nuScenes v1.0 dataset.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use calico_sim::SimConfig;
+use calico_sim::config::CameraRate;
+
+/// Which preset the options start from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Preset {
+    /// Small and fast (2 x 2 blocks, 4 keyframes a scene, 400 x 225 images).
+    Tiny,
+    /// Closer to nuScenes (5 x 5 blocks, 4 locations, 40 keyframes a scene, 1600 x 900 at 12 Hz).
+    NuscenesLike,
+}
+
+/// Camera rate on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Rate {
+    /// Keyframe images only.
+    Keyframes,
+    /// 12 Hz: keyframe images plus 5 sweeps per keyframe interval.
+    Hz12,
+}
 
 /// Arguments of `cargo xtask synth`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Number of scenes.
+    #[arg(long)]
+    pub scenes: usize,
+    /// Output folder (must be empty or not exist).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Master seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Preset the other options override.
+    #[arg(long, value_enum, default_value_t = Preset::Tiny)]
+    pub preset: Preset,
+    /// Image size as a fraction of 1600 x 900.
+    #[arg(long)]
+    pub image_scale: Option<f32>,
+    /// Keyframes (annotated samples at 2 Hz) per scene.
+    #[arg(long)]
+    pub keyframes_per_scene: Option<usize>,
+    /// Camera rate.
+    #[arg(long, value_enum)]
+    pub camera_rate: Option<Rate>,
+    /// Write no camera images (LiDAR only).
+    #[arg(long)]
+    pub no_cameras: bool,
+    /// Table folder name.
+    #[arg(long)]
+    pub version: Option<String>,
+    /// Also write the resolved config and the generation summary (with the per-keyframe truth) as JSON here
+    /// (outside the dataset folder).
+    #[arg(long)]
+    pub summary_json: Option<PathBuf>,
+}
+
+impl Args {
+    fn config(&self) -> SimConfig {
+        let mut cfg = match self.preset {
+            Preset::Tiny => SimConfig::tiny(),
+            Preset::NuscenesLike => SimConfig::nuscenes_like(),
+        };
+        cfg.seed = self.seed;
+        cfg.scenes = self.scenes;
+        if let Some(s) = self.image_scale {
+            cfg.cameras.image_scale = s;
+        }
+        if let Some(k) = self.keyframes_per_scene {
+            cfg.keyframes_per_scene = k;
+        }
+        if let Some(r) = self.camera_rate {
+            cfg.cameras.rate = match r {
+                Rate::Keyframes => CameraRate::KeyframesOnly,
+                Rate::Hz12 => CameraRate::Hz12,
+            };
+        }
+        if self.no_cameras {
+            cfg.cameras.enabled = false;
+        }
+        if let Some(v) = &self.version {
+            cfg.version = v.clone();
+        }
+        cfg
+    }
+}
 
 /// Runs `cargo xtask synth`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("cargo xtask synth is not wired yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let cfg = args.config();
+    cfg.validate()?;
+    let total = calico_sim::work_units(&cfg);
+    let bar = indicatif::ProgressBar::new(total);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} sweeps+frames ({per_sec}, eta {eta})",
+        )
+        .context("progress bar template")?,
+    );
+    let summary = calico_sim::generate(&cfg, &args.out, &|n| bar.inc(n))
+        .with_context(|| format!("generating the synthetic dataset into {}", args.out.display()))?;
+    bar.finish_and_clear();
+    let keyframes = summary.samples.max(1) as f64;
+    println!(
+        "wrote {} ({}): {} scenes, {} samples, {} sample_data ({} LiDAR sweeps, {} images), {} annotations",
+        summary.root.display(),
+        summary.version,
+        summary.scenes,
+        summary.samples,
+        summary.sample_data,
+        summary.lidar_sweeps,
+        summary.camera_images,
+        summary.annotations
+    );
+    println!(
+        "mean {:.0} LiDAR points per keyframe; {:.2} s wall, {:.3} s per keyframe on {} threads",
+        summary.mean_points_per_keyframe,
+        summary.wall_s,
+        summary.wall_s / keyframes,
+        rayon::current_num_threads()
+    );
+    let per_cat: Vec<String> = summary
+        .per_category
+        .iter()
+        .map(|(k, v)| format!("{k}: {v}"))
+        .collect();
+    println!("annotations per category: {}", per_cat.join(", "));
+    if let Some(path) = &args.summary_json {
+        let json = serde_json::json!({ "config": cfg, "summary": summary });
+        std::fs::write(path, serde_json::to_vec_pretty(&json)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
 }

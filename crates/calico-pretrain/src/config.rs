@@ -1,0 +1,629 @@
+//! The strict, typed configuration of a pre-training run, its presets and `key=value` overrides.
+//!
+//! A run is fully described by one [`PretrainConfig`]: the data and augmentations, the two encoders, the
+//! projection heads, the point sampler, the losses and one [`StageConfig`] per stage. Every struct refuses
+//! unknown keys (`deny_unknown_fields`), so a typo in a TOML file or an override fails at load time instead of
+//! being ignored. The resolved config is written into the run folder and read back on `--resume`.
+
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+
+use calico_cluster::PoolingConfig;
+use calico_contrast::{LossConfig, SamplerConfig, Shortfall};
+use calico_geometry::BevAugmentationConfig;
+use calico_geometry::camera::{ImageAugMode, ImageAugmentationConfig};
+use calico_models::camera::CameraEncoderConfig;
+use calico_models::lidar::LidarEncoderConfig;
+use calico_train::{AdamWConfig, CosineSchedule};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// The pre-training method (the rows of the paper's comparison table).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Method {
+    /// PRC on the LiDAR encoder, then RAD of the camera encoder from the frozen PRC teacher (the default).
+    #[serde(rename = "calico")]
+    Calico,
+    /// PRC only (LiDAR).
+    #[serde(rename = "prc")]
+    Prc,
+    /// PointContrast's PointInfoNCE on the LiDAR encoder (no regions).
+    #[serde(rename = "pointcontrast")]
+    PointContrast,
+    /// PLRC with a random BEV grid partition as regions instead of semantic pooling (LiDAR).
+    #[serde(rename = "plrc-grid")]
+    PlrcGrid,
+    /// PRC, then BEVDistill's dense foreground-weighted feature distillation into the camera encoder.
+    #[serde(rename = "prc-bevdistill")]
+    PrcBevDistill,
+    /// SimIPU-style single-stage joint training: LiDAR intra-modal plus LiDAR-camera inter-modal contrast.
+    #[serde(rename = "simipu")]
+    SimIpu,
+}
+
+impl Method {
+    /// Every method, in the order of the comparison table.
+    pub const ALL: [Method; 6] = [
+        Method::Calico,
+        Method::Prc,
+        Method::PointContrast,
+        Method::PlrcGrid,
+        Method::PrcBevDistill,
+        Method::SimIpu,
+    ];
+
+    /// The name used on the command line and in configs.
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Calico => "calico",
+            Method::Prc => "prc",
+            Method::PointContrast => "pointcontrast",
+            Method::PlrcGrid => "plrc-grid",
+            Method::PrcBevDistill => "prc-bevdistill",
+            Method::SimIpu => "simipu",
+        }
+    }
+
+    /// The stages the method runs, in order.
+    pub fn stages(self) -> Vec<Stage> {
+        match self {
+            Method::Calico => vec![Stage::Prc, Stage::Rad],
+            Method::Prc => vec![Stage::Prc],
+            Method::PointContrast => vec![Stage::PointContrast],
+            Method::PlrcGrid => vec![Stage::PlrcGrid],
+            Method::PrcBevDistill => vec![Stage::Prc, Stage::BevDistill],
+            Method::SimIpu => vec![Stage::SimIpu],
+        }
+    }
+}
+
+impl FromStr for Method {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        Method::ALL.into_iter().find(|m| m.name() == s).ok_or_else(|| {
+            let names: Vec<&str> = Method::ALL.iter().map(|m| m.name()).collect();
+            Error::InvalidArgument(format!(
+                "unknown method `{s}` (expected one of {})",
+                names.join(", ")
+            ))
+        })
+    }
+}
+
+/// One training stage: what is trained, on which batches, with which loss.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Stage {
+    /// LiDAR encoder, two views, `L_PRC` (spec §4).
+    Prc,
+    /// LiDAR encoder, two views, PointInfoNCE (spec §9.1).
+    PointContrast,
+    /// LiDAR encoder, two views, PLRC on random grid regions (spec §9.2).
+    PlrcGrid,
+    /// Camera encoder distilled from the frozen PRC teacher with `L_RAD` (spec §5).
+    Rad,
+    /// Camera encoder distilled from the frozen PRC teacher with BEVDistill's dense loss (spec §9.3).
+    BevDistill,
+    /// LiDAR and camera encoders trained jointly (spec §9.5).
+    SimIpu,
+}
+
+impl Stage {
+    /// The stage's folder name inside the run folder.
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Prc => "prc",
+            Stage::PointContrast => "pointcontrast",
+            Stage::PlrcGrid => "plrc-grid",
+            Stage::Rad => "rad",
+            Stage::BevDistill => "bevdistill",
+            Stage::SimIpu => "simipu",
+        }
+    }
+
+    /// Whether the stage trains the camera encoder from a frozen LiDAR teacher (and so uses `[rad]`).
+    pub fn is_distillation(self) -> bool {
+        matches!(self, Stage::Rad | Stage::BevDistill)
+    }
+
+    /// Whether the stage needs camera images.
+    pub fn needs_images(self) -> bool {
+        matches!(self, Stage::Rad | Stage::BevDistill | Stage::SimIpu)
+    }
+
+    /// A stable number for seed derivation.
+    pub(crate) fn id(self) -> u64 {
+        match self {
+            Stage::Prc => 1,
+            Stage::PointContrast => 2,
+            Stage::PlrcGrid => 3,
+            Stage::Rad => 4,
+            Stage::BevDistill => 5,
+            Stage::SimIpu => 6,
+        }
+    }
+}
+
+/// The compute device: `cpu` or `cuda:N` (the latter needs the crate's `cuda` feature).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub enum DeviceSpec {
+    /// The CPU (candle and rayon use every available core).
+    Cpu,
+    /// CUDA device `ordinal`.
+    Cuda(usize),
+}
+
+impl FromStr for DeviceSpec {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        if s == "cpu" {
+            return Ok(DeviceSpec::Cpu);
+        }
+        let n = s
+            .strip_prefix("cuda:")
+            .or(if s == "cuda" { Some("0") } else { None });
+        match n.map(str::parse::<usize>) {
+            Some(Ok(n)) => Ok(DeviceSpec::Cuda(n)),
+            _ => Err(Error::InvalidArgument(format!(
+                "unknown device `{s}` (expected cpu or cuda:N)"
+            ))),
+        }
+    }
+}
+
+impl TryFrom<String> for DeviceSpec {
+    type Error = Error;
+    fn try_from(s: String) -> Result<Self> {
+        s.parse()
+    }
+}
+
+impl From<DeviceSpec> for String {
+    fn from(d: DeviceSpec) -> String {
+        d.to_string()
+    }
+}
+
+impl std::fmt::Display for DeviceSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            DeviceSpec::Cpu => write!(f, "cpu"),
+            DeviceSpec::Cuda(n) => write!(f, "cuda:{n}"),
+        }
+    }
+}
+
+impl DeviceSpec {
+    /// The candle device; `cuda:N` fails with a clear message unless built with the `cuda` feature.
+    pub fn device(self) -> Result<candle_core::Device> {
+        match self {
+            DeviceSpec::Cpu => Ok(candle_core::Device::Cpu),
+            DeviceSpec::Cuda(n) if cfg!(feature = "cuda") => Ok(candle_core::Device::new_cuda(n)?),
+            DeviceSpec::Cuda(n) => Err(Error::InvalidArgument(format!(
+                "device cuda:{n} needs a build with the `cuda` feature (cargo run -p xtask --features cuda -- pretrain ...)"
+            ))),
+        }
+    }
+}
+
+/// Where the keyframes come from and how they are loaded and augmented.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// Dataset root (the folder holding `samples/` and the table folder).
+    pub root: PathBuf,
+    /// Table folder name (`v1.0-trainval`, `v1.0-mini`, ...).
+    pub version: String,
+    /// LiDAR sweeps aggregated per keyframe, keyframe included (sweep points get region id -1 and are never
+    /// sampled).
+    pub sweeps: usize,
+    /// Close-point removal radius (square), metres.
+    pub min_distance_m: f32,
+    /// Use only the first `limit` keyframes (dataset order).
+    pub limit: Option<usize>,
+    /// Data-loading worker threads.
+    pub workers: usize,
+    /// Batches each worker may prepare ahead of the compute.
+    pub prefetch_batches: usize,
+    /// Region-id cache folder (default `<root>/calico_cache/pool`, the folder of `cargo xtask pool`).
+    pub pool_cache: Option<PathBuf>,
+    /// Distribution of the two PRC views T1, T2 (spec §4.1).
+    pub views: BevAugmentationConfig,
+    /// Distribution of the RAD transformation T3, applied to the LiDAR points and the camera geometry.
+    pub t3: BevAugmentationConfig,
+    /// Image augmentation (resize, crop, flip, rotate), undone by the LSS geometry.
+    pub image: ImageAugmentationConfig,
+}
+
+/// Sizes of the projection heads (spec §11 #8: `C → 256 → 128`, BN + ReLU, L2-normalised).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HeadConfig {
+    /// Hidden width.
+    pub hidden_dim: usize,
+    /// Output (embedding) width; the RAD adaptation head outputs this width too.
+    pub out_dim: usize,
+}
+
+/// Optimisation of one stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageConfig {
+    /// Passes over the keyframes.
+    pub epochs: usize,
+    /// Keyframes per batch (the last incomplete batch of an epoch is dropped).
+    pub batch_size: usize,
+    /// AdamW (peak learning rate, weight decay, clipping).
+    pub optim: AdamWConfig,
+    /// Linear warm-up then cosine decay over all steps of the stage.
+    pub schedule: CosineSchedule,
+    /// Stop the stage after this many steps in total (the schedule still spans all epochs).
+    pub max_steps: Option<u64>,
+    /// Write `checkpoints/last.safetensors` every this many steps (and at the end of the stage).
+    pub checkpoint_every_steps: u64,
+}
+
+/// Everything that determines a pre-training run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PretrainConfig {
+    /// Master seed: weights, shuffling, augmentations and point sampling all derive from it.
+    pub seed: u64,
+    /// The method (which stages run, with which losses).
+    pub method: Method,
+    /// The compute device.
+    pub device: DeviceSpec,
+    /// Data and augmentation.
+    pub data: DataConfig,
+    /// Semantic pooling (the region ids; part of the cache key).
+    pub pooling: PoolingConfig,
+    /// The LiDAR encoder (PointPillars + SECOND + FPN).
+    pub lidar: LidarEncoderConfig,
+    /// The camera encoder (backbone + FPN + LSS).
+    pub camera: CameraEncoderConfig,
+    /// Projection heads.
+    pub head: HeadConfig,
+    /// Point sampling per scene (N semantic-rich, M semantic-less).
+    pub sampler: SamplerConfig,
+    /// Temperatures and weights of every loss.
+    pub loss: LossConfig,
+    /// The LiDAR stage (PRC, or PointContrast / PLRC-grid, and SimIPU's joint stage).
+    pub prc: StageConfig,
+    /// The camera stage (RAD or BEVDistill).
+    pub rad: StageConfig,
+}
+
+/// The named presets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Preset {
+    /// CPU-sized: the built-in synthetic world, small encoders; the whole default run takes minutes.
+    Tiny,
+    /// The paper's setup on nuScenes (spec §2, §4.6, §11).
+    Nuscenes,
+}
+
+impl FromStr for Preset {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "tiny" => Ok(Preset::Tiny),
+            "nuscenes" => Ok(Preset::Nuscenes),
+            _ => Err(Error::InvalidArgument(format!(
+                "unknown preset `{s}` (expected tiny or nuscenes)"
+            ))),
+        }
+    }
+}
+
+impl PretrainConfig {
+    /// The config of a preset.
+    pub fn preset(preset: Preset) -> Self {
+        match preset {
+            Preset::Tiny => Self::tiny(),
+            Preset::Nuscenes => Self::nuscenes(),
+        }
+    }
+
+    /// The paper's setup (spec §2, §4, §5, §11): nuScenes keyframe + 9 sweeps, PointPillars + SECOND + FPN
+    /// (384 ch @ 128x128, 0.8 m), Swin-T + FPN + LSS (80 ch @ 128x128), N = M = 1024, τ = 0.1, α = 0.5,
+    /// AdamW lr 1e-4 wd 0.01, cosine with a 500-step warm-up, 20 epochs per stage, 4 keyframes per batch.
+    pub fn nuscenes() -> Self {
+        let stage = StageConfig {
+            epochs: 20,
+            batch_size: 4,
+            optim: AdamWConfig::calico_pretrain(),
+            schedule: CosineSchedule {
+                warmup_steps: 500,
+                warmup_ratio: 1.0 / 3.0,
+                min_ratio: 1e-3,
+            },
+            max_steps: None,
+            checkpoint_every_steps: 500,
+        };
+        PretrainConfig {
+            seed: 0,
+            method: Method::Calico,
+            device: DeviceSpec::Cpu,
+            data: DataConfig {
+                root: PathBuf::from("data/nuscenes"),
+                version: "v1.0-trainval".into(),
+                sweeps: 10,
+                min_distance_m: 1.0,
+                limit: None,
+                workers: 4,
+                prefetch_batches: 2,
+                pool_cache: None,
+                views: BevAugmentationConfig::calico_pretrain(),
+                t3: BevAugmentationConfig::bevfusion_finetune(),
+                image: ImageAugmentationConfig::bevfusion_train(),
+            },
+            pooling: PoolingConfig::nuscenes(),
+            lidar: LidarEncoderConfig::nuscenes(),
+            camera: CameraEncoderConfig::nuscenes(),
+            head: HeadConfig {
+                hidden_dim: 256,
+                out_dim: 128,
+            },
+            sampler: SamplerConfig::calico(),
+            loss: LossConfig::calico(),
+            prc: stage.clone(),
+            rad: stage,
+        }
+    }
+
+    /// CPU-sized, the default: the synthetic world in `data/synthetic` (keyframe sweep only), the tiny
+    /// encoders of calico-models (LiDAR 96 ch @ 128x128, 0.8 m; camera ResNet-10 + LSS 16 ch @ 64x64, 1.6 m,
+    /// 176x64 images), N = M = 256, AdamW lr 1e-3 with an 8-step warm-up, batch 2, 6 epochs per stage (the
+    /// default run on the 24-keyframe world takes about 5 minutes on 2 cores; measured in the report).
+    pub fn tiny() -> Self {
+        let stage = StageConfig {
+            epochs: 6,
+            batch_size: 2,
+            optim: AdamWConfig {
+                lr: 1e-3,
+                ..AdamWConfig::calico_pretrain()
+            },
+            schedule: CosineSchedule {
+                warmup_steps: 8,
+                warmup_ratio: 1.0 / 3.0,
+                min_ratio: 1e-2,
+            },
+            max_steps: None,
+            checkpoint_every_steps: 10,
+        };
+        let image = ImageAugmentationConfig {
+            final_size_wh_px: [176, 64],
+            resize_range: [0.44, 0.52],
+            bottom_crop_range: [0.0, 0.0],
+            rotate_range_deg: [-5.4, 5.4],
+            flip_prob: 0.5,
+            mode: ImageAugMode::Random,
+        };
+        PretrainConfig {
+            seed: 0,
+            method: Method::Calico,
+            device: DeviceSpec::Cpu,
+            data: DataConfig {
+                root: PathBuf::from("data/synthetic"),
+                version: "v1.0-trainval".into(),
+                sweeps: 1,
+                min_distance_m: 1.0,
+                limit: None,
+                workers: 2,
+                prefetch_batches: 2,
+                pool_cache: None,
+                views: BevAugmentationConfig::calico_pretrain(),
+                t3: BevAugmentationConfig::bevfusion_finetune(),
+                image,
+            },
+            pooling: PoolingConfig::nuscenes(),
+            lidar: LidarEncoderConfig::tiny(),
+            camera: CameraEncoderConfig::tiny(),
+            head: HeadConfig {
+                hidden_dim: 128,
+                out_dim: 64,
+            },
+            sampler: SamplerConfig {
+                n_rich: 256,
+                n_less: 256,
+                shortfall: Shortfall::UseAll,
+            },
+            loss: LossConfig::calico(),
+            prc: stage.clone(),
+            rad: stage,
+        }
+    }
+
+    /// Parses a TOML document (`origin` names it in errors); unknown keys are refused.
+    pub fn from_toml_str(text: &str, origin: &Path) -> Result<Self> {
+        let cfg: Self = toml::from_str(text).map_err(|e| Error::Config {
+            path: origin.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Reads a TOML file.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(crate::error::io_err("read", path))?;
+        Self::from_toml_str(&text, path)
+    }
+
+    /// The config as a TOML document.
+    pub fn to_toml(&self) -> Result<String> {
+        toml::to_string_pretty(self).map_err(|e| Error::Config {
+            path: PathBuf::from("<memory>"),
+            reason: e.to_string(),
+        })
+    }
+
+    /// Applies `key=value` overrides with dotted keys (`prc.epochs=3`, `data.root=/data/nuscenes`,
+    /// `loss.prc_alpha=0.9`). Values are TOML (`3`, `1e-3`, `true`, `[0.9, 1.1]`, `"text"`); a value that does
+    /// not parse as TOML is taken as a string. The result is re-checked strictly, so an unknown key fails.
+    pub fn with_overrides<S: AsRef<str>>(&self, overrides: &[S]) -> Result<Self> {
+        let mut table = toml::Table::try_from(self).map_err(|e| Error::Config {
+            path: PathBuf::from("<memory>"),
+            reason: e.to_string(),
+        })?;
+        for raw in overrides {
+            let raw = raw.as_ref();
+            let (key, value) = raw.split_once('=').ok_or_else(|| Error::Override {
+                key: raw.into(),
+                reason: "expected key=value".into(),
+            })?;
+            set_dotted(&mut table, key.trim(), parse_value(value.trim()))?;
+        }
+        let cfg: Self = table.try_into().map_err(|e: toml::de::Error| Error::Config {
+            path: PathBuf::from("<overrides>"),
+            reason: e.to_string(),
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// The stage config that drives `stage`.
+    pub fn stage(&self, stage: Stage) -> &StageConfig {
+        if stage.is_distillation() {
+            &self.rad
+        } else {
+            &self.prc
+        }
+    }
+
+    /// The region-id cache folder.
+    pub fn pool_cache_root(&self) -> PathBuf {
+        self.data
+            .pool_cache
+            .clone()
+            .unwrap_or_else(|| self.data.root.join("calico_cache").join("pool"))
+    }
+
+    /// Checks the ranges the sub-configs do not check themselves.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |what: String| Err(Error::InvalidArgument(what));
+        if self.data.sweeps == 0 {
+            return bad("data.sweeps must be at least 1 (it counts the keyframe)".into());
+        }
+        if self.data.workers == 0 || self.data.prefetch_batches == 0 {
+            return bad("data.workers and data.prefetch_batches must be at least 1".into());
+        }
+        for (name, s) in [("prc", &self.prc), ("rad", &self.rad)] {
+            if s.epochs == 0 || s.batch_size == 0 || s.checkpoint_every_steps == 0 {
+                return bad(format!(
+                    "{name}.epochs, {name}.batch_size and {name}.checkpoint_every_steps must be >= 1"
+                ));
+            }
+        }
+        if self.head.hidden_dim == 0 || self.head.out_dim == 0 {
+            return bad("head.hidden_dim and head.out_dim must be >= 1".into());
+        }
+        if self.sampler.n_rich + self.sampler.n_less == 0 {
+            return bad("sampler.n_rich + sampler.n_less must be >= 1".into());
+        }
+        self.data.views.validate()?;
+        self.data.t3.validate()?;
+        self.data.image.validate()?;
+        self.pooling.validate()?;
+        self.loss.validate()?;
+        self.camera.validate()?;
+        Ok(())
+    }
+}
+
+/// A TOML value from override text; text that is not TOML is a string.
+fn parse_value(raw: &str) -> toml::Value {
+    match format!("v = {raw}").parse::<toml::Table>() {
+        Ok(mut t) => t
+            .remove("v")
+            .unwrap_or_else(|| toml::Value::String(raw.to_string())),
+        Err(_) => toml::Value::String(raw.to_string()),
+    }
+}
+
+/// Sets `a.b.c = value` in `table`; every parent must already be a table.
+fn set_dotted(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()> {
+    let parts: Vec<&str> = key.split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        return Err(Error::Override {
+            key: key.into(),
+            reason: "empty key segment".into(),
+        });
+    }
+    let (leaf, parents) = parts.split_last().ok_or_else(|| Error::Override {
+        key: key.into(),
+        reason: "empty key".into(),
+    })?;
+    let mut cur = table;
+    for (i, p) in parents.iter().enumerate() {
+        cur = match cur.get_mut(*p) {
+            Some(toml::Value::Table(t)) => t,
+            Some(_) => {
+                let at = parts[..=i].join(".");
+                return Err(Error::Override {
+                    key: key.into(),
+                    reason: format!("`{at}` is not a table"),
+                });
+            }
+            None => {
+                let at = parts[..=i].join(".");
+                return Err(Error::Override {
+                    key: key.into(),
+                    reason: format!("unknown key `{at}`"),
+                });
+            }
+        };
+    }
+    cur.insert((*leaf).to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn methods_and_devices_parse() {
+        for m in Method::ALL {
+            assert_eq!(m.name().parse::<Method>().unwrap(), m);
+        }
+        assert!("simclr".parse::<Method>().is_err());
+        assert_eq!("cuda:1".parse::<DeviceSpec>().unwrap(), DeviceSpec::Cuda(1));
+        assert_eq!("cpu".parse::<DeviceSpec>().unwrap().to_string(), "cpu");
+        assert!("tpu".parse::<DeviceSpec>().is_err());
+    }
+
+    #[test]
+    fn overrides_set_nested_values_and_refuse_unknown_keys() {
+        let cfg = PretrainConfig::tiny()
+            .with_overrides(&[
+                "prc.epochs=3",
+                "loss.prc_alpha=0.9",
+                "method=prc",
+                "data.root=/x/y",
+                "data.limit=4",
+            ])
+            .unwrap();
+        assert_eq!(
+            (cfg.prc.epochs, cfg.loss.prc_alpha, cfg.method),
+            (3, 0.9, Method::Prc)
+        );
+        assert_eq!(
+            (cfg.data.root.as_path(), cfg.data.limit),
+            (Path::new("/x/y"), Some(4))
+        );
+        let err = PretrainConfig::tiny()
+            .with_overrides(&["prc.epochz=3"])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("epochz"), "{err}");
+        let err = PretrainConfig::tiny()
+            .with_overrides(&["nope.epochs=3"])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("nope"), "{err}");
+        assert!(PretrainConfig::tiny().with_overrides(&["prc.epochs=0"]).is_err());
+        assert!(PretrainConfig::tiny().with_overrides(&["prc.epochs"]).is_err());
+    }
+}

@@ -1,0 +1,470 @@
+//! The data path: keyframes with region ids, the per-stage typed batches, and the seed derivation that makes a
+//! batch a pure function of `(seed, stage, epoch, batch)`.
+//!
+//! [`PretrainData`] opens a nuScenes-format dataset and its [`RegionCache`]; [`PretrainData::keyframe`] loads
+//! one [`Keyframe`] (points in the keyframe LiDAR frame, one region id per keyframe point). [`build_batch`]
+//! turns the keyframes of one batch into a [`Batch`]: augmented views, sampled points, warped images and the
+//! camera geometry. Nothing in a batch depends on which thread built it or when.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use calico_contrast::{BevBox, SamplerConfig, Shortfall, random_grid_regions, sample_points};
+use calico_data::nuscenes::NuScenes;
+use calico_data::{CameraFrame, LoadOptions};
+use calico_geometry::{BevAugmentation, Box3d};
+use calico_models::camera::{CameraGeometry, CameraView, SampleGeometry};
+use rand::seq::SliceRandom;
+use rand::{RngCore, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use crate::config::{PretrainConfig, Stage};
+use crate::error::{Error, Result};
+use crate::regions::{PoolReport, RegionCache, kept_ids};
+use crate::warp::{IMAGENET_MEAN, IMAGENET_STD, warp_image};
+
+/// One keyframe as the pre-training needs it.
+#[derive(Debug, Clone)]
+pub struct Keyframe {
+    /// The sample token.
+    pub token: String,
+    /// Points `[x, y, z, intensity, time_lag_s]` in the keyframe LiDAR frame, keyframe sweep first.
+    pub points: Vec<[f32; 5]>,
+    /// Region id of each of the first `regions.len()` (keyframe) points; sweep points have none (-1).
+    pub regions: Vec<i32>,
+    /// Camera images with calibration (empty when not loaded).
+    pub cameras: Vec<CameraFrame>,
+    /// Ground-truth boxes in the keyframe LiDAR frame (used only by the BEVDistill baseline's masks).
+    pub boxes: Vec<Box3d>,
+}
+
+/// The keyframes of a run and their region ids.
+#[derive(Debug, Clone)]
+pub struct PretrainData {
+    nusc: Arc<NuScenes>,
+    samples: Vec<usize>,
+    cache: RegionCache,
+    sweeps: usize,
+    min_distance_m: f32,
+}
+
+impl PretrainData {
+    /// Opens the dataset of `cfg.data` and the region cache of `cfg.pooling`.
+    pub fn open(cfg: &PretrainConfig) -> Result<Self> {
+        let nusc = Arc::new(NuScenes::open(&cfg.data.root, &cfg.data.version)?);
+        let mut samples: Vec<usize> = nusc.ordered_samples().collect();
+        if let Some(n) = cfg.data.limit {
+            samples.truncate(n);
+        }
+        if samples.is_empty() {
+            return Err(Error::InvalidArgument(format!(
+                "dataset {} has no keyframes",
+                cfg.data.root.display()
+            )));
+        }
+        let cache = RegionCache::open(&cfg.pool_cache_root(), &cfg.pooling)?;
+        Ok(Self {
+            nusc,
+            samples,
+            cache,
+            sweeps: cfg.data.sweeps,
+            min_distance_m: cfg.data.min_distance_m,
+        })
+    }
+
+    /// Number of keyframes.
+    pub fn len(&self) -> usize {
+        self.samples.len()
+    }
+
+    /// Whether there are no keyframes (never true for an opened dataset).
+    pub fn is_empty(&self) -> bool {
+        self.samples.is_empty()
+    }
+
+    /// The region cache.
+    pub fn cache(&self) -> &RegionCache {
+        &self.cache
+    }
+
+    /// Pools every keyframe missing from the cache.
+    pub fn ensure_regions(&self) -> Result<PoolReport> {
+        self.cache.ensure(&self.nusc, &self.samples)
+    }
+
+    /// Loads keyframe `index` (0-based among the run's keyframes); `with_regions` reads the pooled ids
+    /// (computing them if absent), otherwise every point gets -1.
+    pub fn keyframe(&self, index: usize, with_regions: bool, with_images: bool) -> Result<Keyframe> {
+        let sample = *self.samples.get(index).ok_or_else(|| {
+            Error::InvalidArgument(format!("keyframe {index} of {} requested", self.samples.len()))
+        })?;
+        let options = LoadOptions {
+            sweeps: self.sweeps,
+            min_distance_m: self.min_distance_m,
+            load_images: with_images,
+        };
+        let s = self.nusc.load(sample, &options)?;
+        let regions = if with_regions {
+            let (file_ids, floats) = self.cache.regions(&self.nusc, sample)?;
+            let ids = kept_ids(&file_ids, &floats, self.min_distance_m);
+            if ids.len() != s.keyframe_points {
+                return Err(Error::RegionCache {
+                    path: self.cache.dir().to_path_buf(),
+                    reason: format!(
+                        "keyframe {} keeps {} points but {} ids",
+                        s.token,
+                        s.keyframe_points,
+                        ids.len()
+                    ),
+                });
+            }
+            ids
+        } else {
+            vec![-1; s.keyframe_points]
+        };
+        let points = s
+            .lidar
+            .points
+            .iter()
+            .map(|p| [p.x_m, p.y_m, p.z_m, p.intensity, p.time_lag_s])
+            .collect();
+        let boxes = s.annotations.iter().map(|a| a.box_in_lidar).collect();
+        Ok(Keyframe {
+            token: s.token,
+            points,
+            regions,
+            cameras: s.cameras,
+            boxes,
+        })
+    }
+}
+
+/// One augmented view of a scene.
+#[derive(Debug, Clone)]
+pub struct View {
+    /// The augmented points (network input).
+    pub points: Vec<[f32; 5]>,
+    /// Augmented `(x, y)` of the sampled points, in sample order.
+    pub sampled_xy_m: Vec<[f32; 2]>,
+    /// The augmentation.
+    pub aug: BevAugmentation,
+}
+
+/// One scene of a batch.
+#[derive(Debug, Clone)]
+pub struct SceneItem {
+    /// The sample token.
+    pub token: String,
+    /// Two views (two-view stages) or one (T3, distillation stages).
+    pub views: Vec<View>,
+    /// Region id of each sampled point (-1 semantic-less); grid-cell ids for PLRC-grid.
+    pub regions: Vec<i32>,
+    /// Ground-truth boxes in BEV after the view's augmentation (BEVDistill only; empty otherwise).
+    pub boxes: Vec<BevBox>,
+}
+
+/// Normalised, augmented camera images of a batch and their geometry.
+#[derive(Debug, Clone)]
+pub struct ImageBatch {
+    /// `(b, n, 3, h, w)` row-major, ImageNet-normalised.
+    pub pixels: Vec<f32>,
+    /// Cameras per scene.
+    pub cameras: usize,
+    /// `[h, w]` of every image.
+    pub size_hw: [usize; 2],
+    /// Calibration, image augmentation and BEV augmentation of every image.
+    pub geometry: CameraGeometry,
+}
+
+/// One typed batch.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    /// Epoch (0-based).
+    pub epoch: u64,
+    /// Batch index within the epoch.
+    pub index: u64,
+    /// The scenes.
+    pub scenes: Vec<SceneItem>,
+    /// Images (stages that need them).
+    pub images: Option<ImageBatch>,
+}
+
+/// SplitMix64 mixing of a seed with tags: independent streams per `(stage, epoch, batch, ...)`.
+pub fn derive_seed(seed: u64, tags: &[u64]) -> u64 {
+    let mut h = seed ^ 0x5851_f42d_4c95_7f2d;
+    for &t in tags {
+        h = splitmix(h ^ splitmix(t.wrapping_add(0x9e37_79b9_7f4a_7c15)));
+    }
+    h
+}
+
+fn splitmix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// The generator of batch `index` of `epoch` in `stage`: ChaCha8 keyed by the stage seed, stream = epoch,
+/// positioned at `index << 40` words. Checkpoints store its position, so a resumed run can check it.
+pub fn batch_rng(seed: u64, stage: Stage, epoch: u64, index: u64) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(seed, &[stage.id()]));
+    rng.set_stream(epoch);
+    rng.set_word_pos(u128::from(index) << 40);
+    rng
+}
+
+/// The keyframe order of `epoch`: a seeded permutation.
+pub fn epoch_order(seed: u64, stage: Stage, epoch: u64, n: usize) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..n).collect();
+    order.shuffle(&mut ChaCha8Rng::seed_from_u64(derive_seed(
+        seed,
+        &[stage.id(), 0xE90C, epoch],
+    )));
+    order
+}
+
+/// Batches per epoch (the last incomplete batch is dropped).
+pub fn steps_per_epoch(n_keyframes: usize, batch_size: usize) -> Result<u64> {
+    let steps = n_keyframes / batch_size.max(1);
+    if steps == 0 {
+        return Err(Error::InvalidArgument(format!(
+            "batch size {batch_size} is larger than the {n_keyframes} keyframes of the dataset"
+        )));
+    }
+    Ok(steps as u64)
+}
+
+/// Builds the batch of optimizer step `step` of `stage` (a pure function of its arguments).
+pub fn build_batch(data: &PretrainData, cfg: &PretrainConfig, stage: Stage, step: u64) -> Result<Batch> {
+    let b = cfg.stage(stage).batch_size;
+    let per_epoch = steps_per_epoch(data.len(), b)?;
+    let (epoch, index) = (step / per_epoch, step % per_epoch);
+    let order = epoch_order(cfg.seed, stage, epoch, data.len());
+    let start = index as usize * b;
+    let ids = &order[start..start + b];
+    let mut rng = batch_rng(cfg.seed, stage, epoch, index);
+    let seeds: Vec<u64> = ids.iter().map(|_| rng.next_u64()).collect();
+    let items: Vec<(SceneItem, Option<SampleImages>)> = ids
+        .par_iter()
+        .zip(&seeds)
+        .map(|(&i, &s)| build_scene(data, cfg, stage, i, s))
+        .collect::<Result<_>>()?;
+    let mut scenes = Vec::with_capacity(b);
+    let mut images: Option<ImageBatch> = None;
+    for (scene, imgs) in items {
+        scenes.push(scene);
+        if let Some(si) = imgs {
+            let batch = images.get_or_insert_with(|| ImageBatch {
+                pixels: Vec::new(),
+                cameras: si.cameras,
+                size_hw: si.size_hw,
+                geometry: CameraGeometry { samples: Vec::new() },
+            });
+            if batch.cameras != si.cameras {
+                return Err(Error::InvalidArgument(format!(
+                    "scenes of one batch have {} and {} cameras",
+                    batch.cameras, si.cameras
+                )));
+            }
+            batch.pixels.extend_from_slice(&si.pixels);
+            batch.geometry.samples.push(si.geometry);
+        }
+    }
+    Ok(Batch {
+        epoch,
+        index,
+        scenes,
+        images,
+    })
+}
+
+struct SampleImages {
+    pixels: Vec<f32>,
+    cameras: usize,
+    size_hw: [usize; 2],
+    geometry: SampleGeometry,
+}
+
+fn build_scene(
+    data: &PretrainData,
+    cfg: &PretrainConfig,
+    stage: Stage,
+    index: usize,
+    seed: u64,
+) -> Result<(SceneItem, Option<SampleImages>)> {
+    let region_free = matches!(stage, Stage::PointContrast | Stage::PlrcGrid);
+    let kf = data.keyframe(index, !region_free, stage.needs_images())?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    // Region-free baselines sample uniformly over the keyframe points (no pooling information).
+    let sampled = if region_free {
+        let n = cfg.sampler.n_rich + cfg.sampler.n_less;
+        let all_less = vec![-1; kf.regions.len()];
+        sample_points(
+            &all_less,
+            &SamplerConfig {
+                n_rich: 0,
+                n_less: n,
+                shortfall: Shortfall::UseAll,
+            },
+            rng.next_u64(),
+        )?
+    } else {
+        sample_points(&kf.regions, &cfg.sampler, rng.next_u64())?
+    };
+    let n_views = if stage.is_distillation() { 1 } else { 2 };
+    let aug_cfg = if stage.is_distillation() {
+        &cfg.data.t3
+    } else {
+        &cfg.data.views
+    };
+    let mut views = Vec::with_capacity(n_views);
+    for _ in 0..n_views {
+        let aug = aug_cfg.sample(&mut rng)?;
+        views.push(augmented_view(&kf.points, &sampled.indices, aug)?);
+    }
+    let regions = if stage == Stage::PlrcGrid {
+        let xy: Vec<[f32; 2]> = sampled
+            .indices
+            .iter()
+            .map(|&i| xy_of(&kf.points[i as usize]))
+            .collect();
+        let v = &cfg.lidar.voxelize;
+        random_grid_regions(
+            &xy,
+            v.x_range_m,
+            v.y_range_m,
+            cfg.loss.plrc_grid.cells_per_axis,
+            rng.next_u64(),
+        )?
+    } else {
+        sampled.regions.clone()
+    };
+    let boxes = if stage == Stage::BevDistill {
+        let aug = views[0].aug;
+        kf.boxes
+            .iter()
+            .map(|b| {
+                let b = aug.apply_to_box(b);
+                BevBox {
+                    center_xy_m: [b.center.x, b.center.y],
+                    length_m: b.size_wlh_m[1],
+                    width_m: b.size_wlh_m[0],
+                    yaw_rad: b.yaw_rad,
+                }
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let images = if stage.needs_images() {
+        Some(scene_images(cfg, &kf.cameras, &views[0].aug, &mut rng)?)
+    } else {
+        None
+    };
+    Ok((
+        SceneItem {
+            token: kf.token,
+            views,
+            regions,
+            boxes,
+        },
+        images,
+    ))
+}
+
+fn xy_of(p: &[f32; 5]) -> [f32; 2] {
+    [p[0], p[1]]
+}
+
+fn augmented_view(points: &[[f32; 5]], sampled: &[u32], aug: BevAugmentation) -> Result<View> {
+    let mut flat: Vec<f32> = points.iter().flatten().copied().collect();
+    aug.apply_to_points(&mut flat, 5)?;
+    let points: Vec<[f32; 5]> = flat
+        .chunks_exact(5)
+        .map(|c| [c[0], c[1], c[2], c[3], c[4]])
+        .collect();
+    let sampled_xy_m = sampled.iter().map(|&i| xy_of(&points[i as usize])).collect();
+    Ok(View {
+        points,
+        sampled_xy_m,
+        aug,
+    })
+}
+
+/// Augments and normalises every camera image of a scene and records the geometry LSS needs.
+fn scene_images(
+    cfg: &PretrainConfig,
+    cameras: &[CameraFrame],
+    bev_aug: &BevAugmentation,
+    rng: &mut ChaCha8Rng,
+) -> Result<SampleImages> {
+    if cameras.is_empty() {
+        return Err(Error::InvalidArgument(
+            "the stage needs camera images but the keyframe has none".into(),
+        ));
+    }
+    let [w, h] = cfg.data.image.final_size_wh_px;
+    let (w, h) = (w as usize, h as usize);
+    if [h, w] != cfg.camera.vtransform.image_size_hw_px {
+        return Err(Error::InvalidArgument(format!(
+            "data.image.final_size_wh_px {:?} does not match camera.vtransform.image_size_hw_px {:?} (h, w)",
+            cfg.data.image.final_size_wh_px, cfg.camera.vtransform.image_size_hw_px
+        )));
+    }
+    let augs = cameras
+        .iter()
+        .map(|c| cfg.data.image.sample([c.image.width(), c.image.height()], rng))
+        .collect::<calico_geometry::Result<Vec<_>>>()?;
+    let mut pixels = vec![0f32; cameras.len() * 3 * h * w];
+    pixels
+        .par_chunks_mut(3 * h * w)
+        .zip(cameras.par_iter().zip(&augs))
+        .try_for_each(|(out, (cam, aug))| {
+            warp_image(&cam.image, aug, [w, h], IMAGENET_MEAN, IMAGENET_STD, out)
+        })?;
+    let views = cameras
+        .iter()
+        .zip(&augs)
+        .map(|(c, aug)| CameraView {
+            intrinsics: c.intrinsics,
+            lidar_from_camera: c.lidar_from_camera,
+            img_aug_from_image: aug.matrix4(),
+        })
+        .collect();
+    Ok(SampleImages {
+        pixels,
+        cameras: cameras.len(),
+        size_hw: [h, w],
+        geometry: SampleGeometry::new(views, bev_aug),
+    })
+}
+
+/// Whether `root/<version>/sample.json` exists (a dataset is there).
+pub fn dataset_exists(root: &Path, version: &str) -> bool {
+    root.join(version).join("sample.json").is_file()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn batch_rngs_are_distinct_and_reproducible() {
+        let a: Vec<u64> = (0..4)
+            .map(|_| batch_rng(7, Stage::Prc, 1, 2).next_u64())
+            .collect();
+        assert!(a.windows(2).all(|w| w[0] == w[1]));
+        let b = batch_rng(7, Stage::Prc, 1, 3).next_u64();
+        let c = batch_rng(7, Stage::Prc, 2, 2).next_u64();
+        let d = batch_rng(7, Stage::Rad, 1, 2).next_u64();
+        assert!(a[0] != b && a[0] != c && a[0] != d && b != c);
+        let mut o = epoch_order(1, Stage::Prc, 0, 10);
+        assert_ne!(o, epoch_order(1, Stage::Prc, 1, 10));
+        o.sort_unstable();
+        assert_eq!(o, (0..10).collect::<Vec<_>>());
+        assert!(steps_per_epoch(3, 4).is_err());
+        assert_eq!(steps_per_epoch(9, 4).unwrap(), 2);
+    }
+}

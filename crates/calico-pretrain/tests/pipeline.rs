@@ -1,0 +1,349 @@
+//! End-to-end tests on a very small synthetic world: a 2-step smoke run of every stage, exact resume, the NaN
+//! guard, data-worker independence and config strictness.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use calico_pretrain::{
+    Error, Method, PretrainConfig, PretrainData, RunOptions, Silent, Stage, StageOutcome, build_batch,
+};
+use calico_train::LoadedCheckpoint;
+use candle_core::Device;
+
+/// One scene of 4 keyframes with a sparse LiDAR and 100 x 56 images, pooled once.
+fn dataset() -> &'static Path {
+    static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let mut sim = calico_sim::SimConfig::tiny();
+        sim.scenes = 1;
+        sim.keyframes_per_scene = 4;
+        sim.lidar.lead_in_sweeps = 0;
+        sim.lidar.azimuth_steps = 360;
+        sim.cameras.image_scale = 0.0625;
+        let root = dir.path().join("world");
+        calico_sim::generate(&sim, &root, &|_| {}).unwrap();
+        PretrainData::open(&small(&root))
+            .unwrap()
+            .ensure_regions()
+            .unwrap();
+        dir
+    })
+    .path()
+    .join("world")
+    .leak()
+}
+
+/// A config sized for tests: small BEV grids, 88 x 32 images, 32 + 32 sampled points, batch 2.
+fn small(root: &Path) -> PretrainConfig {
+    let mut cfg = PretrainConfig::tiny()
+        .with_overrides(&[
+            "lidar.voxelize.pillar_m=1.6",
+            "lidar.voxelize.max_pillars=4000",
+            "camera.vtransform.image_size_hw_px=[32, 88]",
+            "camera.vtransform.feature_size_hw=[4, 11]",
+            "data.image.final_size_wh_px=[88, 32]",
+            "data.image.resize_range=[0.9, 1.0]",
+            "sampler.n_rich=32",
+            "sampler.n_less=32",
+            "head.hidden_dim=32",
+            "head.out_dim=16",
+            "prc.epochs=1",
+            "rad.epochs=1",
+            "prc.checkpoint_every_steps=1",
+            "rad.checkpoint_every_steps=1",
+        ])
+        .unwrap();
+    cfg.data.root = root.to_path_buf();
+    cfg
+}
+
+fn config(method: Method) -> PretrainConfig {
+    PretrainConfig {
+        method,
+        ..small(dataset())
+    }
+}
+
+fn model_weights(path: &Path) -> Vec<(String, Vec<f32>)> {
+    let tensors = candle_core::safetensors::load(path, &Device::Cpu).unwrap();
+    let mut out: Vec<(String, Vec<f32>)> = tensors
+        .into_iter()
+        .filter(|(k, _)| k.starts_with("model."))
+        .map(|(k, t)| (k, t.flatten_all().unwrap().to_vec1::<f32>().unwrap()))
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}
+
+fn run_dir(name: &str) -> (tempfile::TempDir, PathBuf) {
+    let t = tempfile::tempdir().unwrap();
+    let p = t.path().join(name);
+    (t, p)
+}
+
+#[test]
+fn calico_runs_prc_then_rad_and_writes_the_run_folder() {
+    let cfg = config(Method::Calico);
+    let (_t, dir) = run_dir("calico");
+    let s = calico_pretrain::run(&cfg, &dir, &RunOptions::default(), &mut Silent).unwrap();
+    assert_eq!(s.stages.len(), 2);
+    for stage in &s.stages {
+        assert_eq!(
+            (stage.outcome, stage.end_step),
+            (StageOutcome::Finished, 2),
+            "{stage:?}"
+        );
+        assert!(stage.first_loss.unwrap().is_finite() && stage.last_loss.unwrap().is_finite());
+        let lines = calico_train::MetricsLog::read_all(&stage.dir.join("metrics.jsonl")).unwrap();
+        assert_eq!(lines.len(), 2);
+        assert!(
+            lines.iter().all(|l| l["grad_norm"].as_f64().unwrap() > 0.0),
+            "{lines:?}"
+        );
+        assert!(stage.dir.join("loss.png").exists());
+    }
+    assert!(dir.join("losses.png").exists() && dir.join("summary.json").exists());
+    assert_eq!(PretrainConfig::load(&dir.join("config.toml")).unwrap(), cfg);
+    // The RAD checkpoint holds the camera student only; the teacher is not trained or saved.
+    let rad = model_weights(&s.stages[1].checkpoint);
+    assert!(rad.iter().any(|(k, _)| k.starts_with("model.encoders.camera.")));
+    assert!(rad.iter().all(|(k, _)| !k.starts_with("model.encoders.lidar.")));
+    // A second run into the same folder is refused.
+    let err = calico_pretrain::run(&cfg, &dir, &RunOptions::default(), &mut Silent).unwrap_err();
+    assert!(matches!(err, Error::Run { .. }), "{err}");
+}
+
+#[test]
+fn every_baseline_stage_takes_two_steps() {
+    for method in [
+        Method::PointContrast,
+        Method::PlrcGrid,
+        Method::PrcBevDistill,
+        Method::SimIpu,
+    ] {
+        let (_t, dir) = run_dir(method.name());
+        let s = calico_pretrain::run(&config(method), &dir, &RunOptions::default(), &mut Silent).unwrap();
+        assert_eq!(s.stages.len(), method.stages().len());
+        for stage in &s.stages {
+            assert_eq!(stage.end_step, 2, "{method:?} {stage:?}");
+            assert!(stage.last_loss.unwrap().is_finite(), "{method:?} {stage:?}");
+        }
+    }
+}
+
+#[test]
+fn stop_after_k_steps_and_resume_gives_the_weights_of_2k_steps() {
+    let cfg = PretrainConfig {
+        method: Method::Prc,
+        ..config(Method::Prc)
+    }
+    .with_overrides(&["prc.batch_size=1", "prc.epochs=1", "data.workers=2"])
+    .unwrap();
+    let (_a, straight) = run_dir("straight");
+    let s = calico_pretrain::run(&cfg, &straight, &RunOptions::default(), &mut Silent).unwrap();
+    assert_eq!(s.stages[0].end_step, 4);
+
+    let (_b, split) = run_dir("split");
+    let stop = RunOptions {
+        stop_at_step: Some(2),
+        ..RunOptions::default()
+    };
+    let first = calico_pretrain::run(&cfg, &split, &stop, &mut Silent).unwrap();
+    assert!(first.stopped);
+    assert_eq!(
+        (first.stages[0].outcome, first.stages[0].end_step),
+        (StageOutcome::Stopped, 2)
+    );
+    let halfway = model_weights(&first.stages[0].checkpoint);
+    let resumed = calico_pretrain::resume(&split, &RunOptions::default(), &mut Silent).unwrap();
+    assert_eq!((resumed.stages[0].start_step, resumed.stages[0].end_step), (2, 4));
+
+    let a = model_weights(&s.stages[0].checkpoint);
+    let b = model_weights(&resumed.stages[0].checkpoint);
+    assert_eq!(a.len(), b.len());
+    assert!(a == b, "resumed weights differ from the uninterrupted run");
+    assert!(a != halfway, "the last two steps changed nothing");
+    let steps: Vec<u64> = calico_train::MetricsLog::read_all(&split.join("prc/metrics.jsonl"))
+        .unwrap()
+        .iter()
+        .map(|l| l["step"].as_u64().unwrap())
+        .collect();
+    assert_eq!(steps, vec![1, 2, 3, 4]);
+}
+
+#[test]
+fn a_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint() {
+    let cfg = config(Method::Prc).with_overrides(&["prc.batch_size=1"]).unwrap();
+    let (_t, dir) = run_dir("nan");
+    let nan = RunOptions {
+        inject_nan_at_step: Some(2),
+        ..RunOptions::default()
+    };
+    let err = calico_pretrain::run(&cfg, &dir, &nan, &mut Silent).unwrap_err();
+    let last = dir.join("prc/checkpoints/last.safetensors");
+    match &err {
+        Error::NonFiniteLoss {
+            stage,
+            step,
+            value,
+            checkpoint,
+        } => {
+            assert_eq!((stage.as_str(), *step), ("prc", 2));
+            assert!(value.is_nan());
+            assert_eq!(checkpoint.as_deref(), Some(last.as_path()));
+        }
+        other => panic!("expected NonFiniteLoss, got {other}"),
+    }
+    assert!(err.to_string().contains("not finite"), "{err}");
+    assert_eq!(LoadedCheckpoint::read(&last, &Device::Cpu).unwrap().meta.step, 2);
+    assert!(!dir.join("prc/checkpoints/final.safetensors").exists());
+    // The kept checkpoint is the clean 2-step state.
+    let (_c, clean) = run_dir("clean");
+    let stop = RunOptions {
+        stop_at_step: Some(2),
+        ..RunOptions::default()
+    };
+    let s = calico_pretrain::run(&cfg, &clean, &stop, &mut Silent).unwrap();
+    assert!(model_weights(&last) == model_weights(&s.stages[0].checkpoint));
+}
+
+#[test]
+fn batches_do_not_depend_on_the_number_of_workers() {
+    let one = config(Method::Calico)
+        .with_overrides(&["data.workers=1", "data.prefetch_batches=1"])
+        .unwrap();
+    let three = config(Method::Calico)
+        .with_overrides(&["data.workers=3", "data.prefetch_batches=2"])
+        .unwrap();
+    let data = PretrainData::open(&one).unwrap();
+    for stage in [Stage::Prc, Stage::Rad] {
+        let a = build_batch(&data, &one, stage, 1).unwrap();
+        let b = build_batch(&data, &three, stage, 1).unwrap();
+        assert_eq!(
+            a.scenes.iter().map(|s| &s.token).collect::<Vec<_>>(),
+            b.scenes.iter().map(|s| &s.token).collect::<Vec<_>>()
+        );
+        assert_eq!(a.scenes[0].regions, b.scenes[0].regions);
+        assert_eq!(
+            a.scenes[0].views[0].sampled_xy_m,
+            b.scenes[0].views[0].sampled_xy_m
+        );
+        assert_eq!(
+            a.images.as_ref().map(|i| i.pixels.clone()),
+            b.images.as_ref().map(|i| i.pixels.clone())
+        );
+    }
+    let (_a, da) = run_dir("w1");
+    let (_b, db) = run_dir("w3");
+    let prc_one = PretrainConfig {
+        method: Method::Prc,
+        ..one
+    };
+    let prc_three = PretrainConfig {
+        method: Method::Prc,
+        ..three
+    };
+    let sa = calico_pretrain::run(&prc_one, &da, &RunOptions::default(), &mut Silent).unwrap();
+    let sb = calico_pretrain::run(&prc_three, &db, &RunOptions::default(), &mut Silent).unwrap();
+    assert!(model_weights(&sa.stages[0].checkpoint) == model_weights(&sb.stages[0].checkpoint));
+}
+
+#[test]
+fn two_views_differ_but_carry_the_same_points_and_regions() {
+    let cfg = config(Method::Prc);
+    let data = PretrainData::open(&cfg).unwrap();
+    let batch = build_batch(&data, &cfg, Stage::Prc, 0).unwrap();
+    let scene = &batch.scenes[0];
+    assert_eq!(scene.views.len(), 2);
+    assert_ne!(scene.views[0].aug, scene.views[1].aug);
+    assert!(
+        scene.regions.iter().any(|&r| r >= 0),
+        "no semantic-rich point sampled"
+    );
+    // Undoing each view's augmentation gives the same physical point.
+    for (p, q) in scene.views[0]
+        .sampled_xy_m
+        .iter()
+        .zip(&scene.views[1].sampled_xy_m)
+        .take(10)
+    {
+        let inv0 = scene.views[0].aug.lidar_from_lidar_aug().unwrap();
+        let inv1 = scene.views[1].aug.lidar_from_lidar_aug().unwrap();
+        let a = inv0.transform_point(&nalgebra::Point3::new(p[0], p[1], 0.0));
+        let b = inv1.transform_point(&nalgebra::Point3::new(q[0], q[1], 0.0));
+        assert!((a.x - b.x).abs() < 1e-3 && (a.y - b.y).abs() < 1e-3, "{a} vs {b}");
+    }
+}
+
+#[test]
+fn unknown_keys_are_refused_and_presets_round_trip() {
+    for cfg in [PretrainConfig::tiny(), PretrainConfig::nuscenes()] {
+        let text = cfg.to_toml().unwrap();
+        assert_eq!(
+            PretrainConfig::from_toml_str(&text, Path::new("preset.toml")).unwrap(),
+            cfg
+        );
+        let bad_top = format!("colour = \"red\"\n{text}");
+        let err = PretrainConfig::from_toml_str(&bad_top, Path::new("bad.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("bad.toml") && err.contains("colour"), "{err}");
+        let bad_nested = text.replacen("[prc]\n", "[prc]\nepochz = 3\n", 1);
+        assert_ne!(bad_nested, text);
+        let err = PretrainConfig::from_toml_str(&bad_nested, Path::new("bad.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("epochz"), "{err}");
+    }
+}
+
+#[test]
+fn a_run_folder_in_use_by_another_process_is_refused() {
+    let (_t, dir) = run_dir("locked");
+    std::fs::create_dir_all(&dir).unwrap();
+    let holder = std::fs::File::create(dir.join("run.lock")).unwrap();
+    holder.try_lock().unwrap();
+    let err =
+        calico_pretrain::run(&config(Method::Prc), &dir, &RunOptions::default(), &mut Silent).unwrap_err();
+    assert!(err.to_string().contains("in use"), "{err}");
+    drop(holder);
+}
+
+#[test]
+fn lss_geometry_undoes_the_image_augmentation_and_applies_t3() {
+    let cfg = config(Method::Calico);
+    let data = PretrainData::open(&cfg).unwrap();
+    let batch = build_batch(&data, &cfg, Stage::Rad, 0).unwrap();
+    let first = calico_pretrain::epoch_order(cfg.seed, Stage::Rad, 0, data.len())[0];
+    let kf = data.keyframe(first, false, true).unwrap();
+    assert_eq!(kf.token, batch.scenes[0].token);
+    let t3 = batch.scenes[0].views[0].aug;
+    let geometry = &batch.images.as_ref().unwrap().geometry.samples[0];
+    let [h, w] = batch.images.as_ref().unwrap().size_hw;
+    let mut checked = 0;
+    for (c, view) in geometry.cameras.iter().enumerate() {
+        let camera_from_lidar = view.lidar_from_camera.inverse();
+        for p in kf.points.iter().step_by(97) {
+            let p_lidar = nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+            let q = camera_from_lidar.transform_point(&p_lidar);
+            if q.z < 1.5 {
+                continue;
+            }
+            let uv = view.intrinsics * q.coords / q.z;
+            let aug = view.img_aug_from_image * nalgebra::Vector4::new(uv.x, uv.y, q.z, 1.0);
+            if !(aug.x >= 0.0 && aug.y >= 0.0 && aug.x < w as f64 && aug.y < h as f64) {
+                continue;
+            }
+            let lifted = geometry.lift(c, aug.x, aug.y, q.z).unwrap();
+            let expected = t3.apply_to_point(&nalgebra::Point3::new(p[0], p[1], p[2]));
+            let d = (lifted.cast::<f32>() - expected).norm();
+            assert!(d < 1e-2, "camera {c}: lifted {lifted} vs T3 point {expected}");
+            checked += 1;
+        }
+    }
+    assert!(
+        checked > 20,
+        "only {checked} points fell inside the augmented images"
+    );
+}
