@@ -105,3 +105,18 @@ fn every_library_crate_has_one_error_type() {
         );
     }
 }
+
+#[test]
+fn library_code_denies_unwrap_expect_and_panic() {
+    let root = workspace_root();
+    let crates = fs::read_dir(root.join("crates")).expect("crates/ exists");
+    for entry in crates.flatten() {
+        let lib_rs = entry.path().join("src/lib.rs");
+        let text = fs::read_to_string(&lib_rs).unwrap_or_default();
+        assert!(
+            text.contains("deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)"),
+            "{} must deny unwrap, expect and panic outside tests",
+            lib_rs.display()
+        );
+    }
+}

@@ -48,6 +48,7 @@
 //! * With [`BorderRule::NearestCore`] the partition does not depend on the input order or the thread count;
 //!   with [`BorderRule::SklearnOrder`] the labels equal scikit-learn's.
 //! * NaN or infinite coordinates are rejected with [`Error::NonFinitePoint`].
+#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
 
 mod error;
 

@@ -43,6 +43,7 @@
 //!
 //! Losses are per scene; the same point index means the same physical point in both views; fused and
 //! composed paths agree to rounding (tested in f64).
+#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
 
 mod bev_sample;
 mod bevdistill;

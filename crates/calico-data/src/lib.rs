@@ -55,6 +55,7 @@
 //!
 //! Sibling crates: calico-geometry (frames, boxes, BEV grids), calico-sim (writes datasets with
 //! [`nuscenes::Tables`]), calico-models and calico-contrast (consume [`Sample`]s).
+#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
 
 mod error;
 pub mod nuscenes;

@@ -43,6 +43,7 @@
 //! assert!((s.iou_max[0] - 2.0 / 3.0).abs() < 1e-6);
 //! assert!((s.miou - 2.0 / 3.0).abs() < 1e-6);
 //! ```
+#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
 
 pub mod boxes;
 pub mod detection;

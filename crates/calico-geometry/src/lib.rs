@@ -83,6 +83,7 @@
 //!
 //! calico-data (nuScenes reader), calico-sim (synthetic nuScenes world), calico-cluster (semantic pooling),
 //! calico-models (camera and LiDAR BEV encoders) and calico-contrast (pre-training losses) all build on these types.
+#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
 #![deny(missing_docs)]
 
 mod augment;

@@ -63,6 +63,7 @@
 //! - Same seed and config: byte-identical files.
 //! - Every annotation's `num_lidar_pts` equals the number of points of its keyframe `.pcd.bin` inside its box.
 //! - Writes are atomic and never leave the output folder.
+#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
 
 mod error;
 
