@@ -6,7 +6,7 @@
 //! reusable buffer only as bytes actually arrive, so a corrupt or hostile length never sizes an allocation.
 
 use std::fs::File;
-use std::io::{BufReader, BufWriter, Read, Seek, SeekFrom, Write};
+use std::io::{BufReader, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
 use crate::{Error, Result};
@@ -394,28 +394,12 @@ pub fn write_tfrecord_file<'a>(
     path: impl AsRef<Path>,
     records: impl IntoIterator<Item = &'a [u8]>,
 ) -> Result<()> {
-    let path = path.as_ref();
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .ok_or_else(|| Error::InvalidArgument(format!("{} has no file name", path.display())))?;
-    let tmp = dir.join(format!(".{}.tmp{}", name.to_string_lossy(), std::process::id()));
-    let result = (|| -> std::io::Result<()> {
-        let file = File::create(&tmp)?;
-        let mut writer = TfRecordWriter::new(BufWriter::new(file));
+    crate::nuscenes::tables::write_atomic(path.as_ref(), |w| {
+        let mut writer = TfRecordWriter::new(w);
         for record in records {
             writer.write_record(record)?;
         }
-        let file = writer.into_inner()?.into_inner().map_err(|e| e.into_error())?;
-        file.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    result.map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        Error::io(path, e)
+        writer.into_inner().map(drop)
     })
 }
 
