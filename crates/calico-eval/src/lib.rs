@@ -11,7 +11,7 @@
 //!   `<` on the distance to the LIDAR_TOP ego pose, `num_pts == 0`, bicycles and motorcycles in bicycle racks).
 //! - [`detection`]: [`accumulate`] (greedy matching, the devkit's tie order), [`calc_ap`], [`calc_tp`] and
 //!   [`evaluate`] → [`DetectionMetrics`] (mAP, TP errors, NDS).
-//! - [`report`]: the JSON object `cargo xtask eval` prints, with per-class and per-distance-band metrics.
+//! - [`report()`]: the JSON object `cargo xtask eval` prints, with per-class and per-distance-band metrics.
 //! - [`segmentation`]: [`SegmentationMetric`] accumulates TP / FP / FN over a set at BEVFusion's thresholds
 //!   0.35..0.65 and gives per-class IoU, the per-class best and mIoU.
 //!
