@@ -33,13 +33,23 @@ pub struct Args {
     pub dataset: DatasetKind,
 }
 
-/// The dataset formats calico reads.
+/// The dataset formats calico reads (`--dataset` of `info`, `pool`, `pretrain` and `--format` of `synth`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum DatasetKind {
     /// nuScenes v1.0 (JSON tables, `.pcd.bin`, JPEG).
     Nuscenes,
     /// Waymo Open Dataset v1 (TFRecord files of `Frame` protos).
     Waymo,
+}
+
+impl DatasetKind {
+    /// calico-data's kind.
+    pub fn kind(self) -> calico_data::DatasetKind {
+        match self {
+            DatasetKind::Nuscenes => calico_data::DatasetKind::NuScenes,
+            DatasetKind::Waymo => calico_data::DatasetKind::Waymo,
+        }
+    }
 }
 
 #[derive(Serialize)]

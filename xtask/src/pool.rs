@@ -1,20 +1,25 @@
-//! `cargo xtask pool`: semantic pooling of every keyframe of a nuScenes-format dataset, cached on disk.
+//! `cargo xtask pool`: semantic pooling of every keyframe of a nuScenes or Waymo dataset, cached on disk.
 //!
-//! Cache layout (default `<root>/calico_cache/pool`, or `--cache DIR`):
+//! Cache layout (default `<root>/calico_cache/pool`, or `--cache DIR`), written through
+//! `calico_pretrain::PoolCache`, the one implementation pre-training reads too:
 //!
 //! ```text
-//! <cache>/<params-hash>/config.json             the resolved PoolingConfig
-//! <cache>/<params-hash>/<sample_data_token>.i32 one little-endian i32 region id per point of the keyframe
-//!                                               LIDAR_TOP .pcd.bin, in file order (-1 semantic-less)
-//! <cache>/<params-hash>/manifest.json           written last: dataset, counts and statistics
+//! <cache>/<params-hash>/config.json        the resolved PoolingConfig
+//! <cache>/<params-hash>/<key>.i32          one little-endian i32 region id per stored keyframe point, in storage
+//!                                          order (-1 semantic-less); key and points: nuScenes the LIDAR_TOP
+//!                                          sample_data token and its .pcd.bin, Waymo `<context>_<timestamp>` and
+//!                                          the frame's converted points (all lasers, both returns)
+//! <cache>/<params-hash>/manifest.json      written last: dataset, counts and statistics
 //! ```
 //!
 //! `<params-hash>` is the FNV-1a 64-bit hash (hex) of the cache format tag and the config's JSON, so changing
 //! any parameter starts a new cache. Every file is written atomically (temporary file, then rename), so an
 //! interrupted run leaves only whole files and the next run resumes: a keyframe whose `.i32` exists with one
-//! value per point is read back instead of recomputed (`--force` recomputes). Points with a NaN or infinite
-//! coordinate get -1. With `--viz DIR`, the first `--viz-count` keyframes are drawn as bird's-eye PNGs (±54 m,
-//! x up, y left; regions coloured, semantic-less points grey, ground-truth boxes white).
+//! value per point is read back instead of recomputed (`--force` recomputes; a file of the wrong length is an
+//! error). Points with a NaN or infinite coordinate get -1. The default pooling is
+//! `calico_pretrain::default_pooling` of the format (Waymo: ground at z = 0 of the vehicle frame). With
+//! `--viz DIR`, the first `--viz-count` keyframes are drawn as bird's-eye PNGs (±54 m, x up, y left; regions
+//! coloured, semantic-less points grey, ground-truth boxes white).
 
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
@@ -22,27 +27,29 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use calico_cluster::pooling::rejection_names;
-use calico_cluster::{PoolingConfig, PoolingStats, SemanticPooling, StridedPoints};
-use calico_data::nuscenes::lidar::read_pcd_bin_floats;
-use calico_data::nuscenes::{LIDAR_CHANNEL, NuScenes};
+use calico_cluster::{PoolingConfig, PoolingStats, SemanticPooling};
+use calico_data::{AnyDataset, DatasetSpec, LoadOptions, SceneDataset, open_dataset};
 use calico_geometry::Box3d;
+use calico_pretrain::{PoolCache, default_pooling, pool_stored};
 use nalgebra::Point3;
 use rayon::prelude::*;
 
 use crate::cluster::write_atomic;
-
-/// Version tag of the cache format, part of the parameter hash.
-const CACHE_FORMAT: &str = "calico-pool-v1";
+use crate::info::DatasetKind;
 
 /// Arguments of `cargo xtask pool`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Dataset root (the folder holding `samples/` and the version folder).
+    /// Dataset root (nuScenes: the folder holding `samples/` and the version folder; Waymo: searched for
+    /// `*.tfrecord` files).
     #[arg(long)]
     root: PathBuf,
-    /// Table folder name (`v1.0-mini`, `v1.0-trainval`, ...).
+    /// Table folder name (`v1.0-mini`, `v1.0-trainval`, ...); required for nuScenes.
     #[arg(long)]
-    version: String,
+    version: Option<String>,
+    /// Which on-disk format `--root` holds.
+    #[arg(long, value_enum, default_value_t = DatasetKind::Nuscenes)]
+    dataset: DatasetKind,
     /// Cache folder (default `<root>/calico_cache/pool`).
     #[arg(long)]
     cache: Option<PathBuf>,
@@ -61,7 +68,7 @@ pub struct Args {
     /// Recompute keyframes already in the cache.
     #[arg(long)]
     force: bool,
-    /// Pooling configuration as JSON (default: `PoolingConfig::nuscenes()`).
+    /// Pooling configuration as JSON (default: the format's default pooling).
     #[arg(long)]
     config: Option<PathBuf>,
 }
@@ -79,30 +86,44 @@ struct Frame {
 
 /// Runs `cargo xtask pool`.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    let kind = args.dataset.kind();
     let config = match &args.config {
         Some(p) => serde_json::from_str::<PoolingConfig>(
             &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
         )
         .with_context(|| format!("parsing {}", p.display()))?,
-        None => PoolingConfig::nuscenes(),
+        None => default_pooling(kind),
     };
-    config.validate()?;
-    let config_json = serde_json::to_string_pretty(&config)?;
-    let hash = fnv1a64(format!("{CACHE_FORMAT}\n{config_json}").as_bytes());
     let cache_root = args
         .cache
         .clone()
         .unwrap_or_else(|| args.root.join("calico_cache").join("pool"));
-    let dir = cache_root.join(format!("{hash:016x}"));
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    write_atomic(&dir.join("config.json"), config_json.as_bytes())?;
+    let cache = PoolCache::open(&cache_root, &config)?;
     if let Some(v) = &args.viz {
         std::fs::create_dir_all(v).with_context(|| format!("creating {}", v.display()))?;
     }
-
-    let nusc = NuScenes::open(&args.root, &args.version)
-        .with_context(|| format!("opening {} {}", args.root.display(), args.version))?;
-    let mut samples: Vec<usize> = nusc.ordered_samples().collect();
+    let version = match kind {
+        calico_data::DatasetKind::NuScenes => args
+            .version
+            .clone()
+            .context("--version is required for a nuScenes dataset")?,
+        calico_data::DatasetKind::Waymo => String::new(),
+    };
+    let dataset = open_dataset(&DatasetSpec {
+        kind,
+        root: args.root.clone(),
+        version,
+        split: None,
+        load: LoadOptions::keyframe_lidar_only(),
+    })
+    .with_context(|| {
+        format!(
+            "opening the {} dataset under {}",
+            kind.name(),
+            args.root.display()
+        )
+    })?;
+    let mut samples: Vec<usize> = (0..dataset.len()).collect();
     if let Some(n) = args.limit {
         samples.truncate(n);
     }
@@ -135,7 +156,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                         .map_err(|e| anyhow::anyhow!("{e}"))
                         .and_then(|p| {
                             let viz = args.viz.as_deref().filter(|_| k < args.viz_count);
-                            pool_keyframe(&nusc, sample, p, &dir, args.force, viz)
+                            pool_keyframe(&dataset, sample, p, &cache, args.force, viz)
                         });
                     bar.inc(1);
                     result
@@ -155,14 +176,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let summary = summarize(
         &frames,
         &args,
-        &dir,
-        hash,
+        cache.dir(),
+        cache.hash(),
         t0.elapsed().as_secs_f64(),
         samples.len(),
         &errors,
     );
     write_atomic(
-        &dir.join("manifest.json"),
+        &cache.dir().join("manifest.json"),
         serde_json::to_string_pretty(&summary)?.as_bytes(),
     )?;
     println!("{summary}");
@@ -178,40 +199,31 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
 /// Pools (or reads back) one keyframe and computes its statistics.
 fn pool_keyframe(
-    nusc: &NuScenes,
-    sample: usize,
+    dataset: &AnyDataset,
+    index: usize,
     pooling: &mut SemanticPooling,
-    dir: &Path,
+    cache: &PoolCache,
     force: bool,
     viz: Option<&Path>,
 ) -> anyhow::Result<Frame> {
-    let sd = nusc.keyframe(sample, LIDAR_CHANNEL)?;
-    let rec = &nusc.tables().sample_data[sd];
-    if rec.token.is_empty()
-        || !rec
-            .token
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
-    {
-        bail!("sample_data token {:?} is not a plain file name", rec.token);
-    }
-    let path = nusc.blob_path("sample_data", &rec.token, &rec.filename)?;
-    let floats = read_pcd_bin_floats(&path).with_context(|| format!("reading {}", path.display()))?;
-    let n = floats.len() / 5;
-    let out_path = dir.join(format!("{}.i32", rec.token));
+    let stored = dataset.stored_keyframe(index)?;
+    let floats = &stored.floats;
     let mut frame = Frame::default();
     let mut regions = Vec::new();
-    let cached = if force { None } else { read_cached(&out_path, n) };
+    let cached = if force {
+        None
+    } else {
+        cache.read(&stored.key, stored.len())?
+    };
     if let Some(r) = cached {
         regions = r;
         frame.cached = true;
         frame.stats = stats_from_regions(&regions);
     } else {
         let t = Instant::now();
-        frame.stats = pool_finite(pooling, &floats, &mut regions)?;
+        frame.stats = pool_stored(pooling, floats, &mut regions)?;
         frame.pool_ms = t.elapsed().as_secs_f64() * 1e3;
-        let bytes: Vec<u8> = regions.iter().flat_map(|r| r.to_le_bytes()).collect();
-        write_atomic(&out_path, &bytes)?;
+        cache.write(&stored.key, &regions)?;
     }
     let k = regions
         .iter()
@@ -224,56 +236,14 @@ fn pool_keyframe(
             frame.region_sizes[r as usize] += 1;
         }
     }
-    let boxes: Vec<Box3d> = nusc
-        .annotations(sample)?
-        .into_iter()
-        .map(|a| a.box_in_lidar)
-        .collect();
+    let boxes = &stored.boxes;
     if !boxes.is_empty() {
-        frame.gt = Some(gt_scores(&floats, &regions, &boxes, k));
+        frame.gt = Some(gt_scores(floats, &regions, boxes, k));
     }
     if let Some(v) = viz {
-        draw_bev(&v.join(format!("{}.png", rec.token)), &floats, &regions, &boxes)?;
+        draw_bev(&v.join(format!("{}.png", stored.key)), floats, &regions, boxes)?;
     }
     Ok(frame)
-}
-
-/// Pools the finite points; points with a non-finite coordinate get -1.
-fn pool_finite(
-    pooling: &mut SemanticPooling,
-    floats: &[f32],
-    regions: &mut Vec<i32>,
-) -> anyhow::Result<PoolingStats> {
-    let points = StridedPoints::new(floats, 5)?;
-    let finite = |i: usize| floats[5 * i..5 * i + 3].iter().all(|v| v.is_finite());
-    let n = floats.len() / 5;
-    if (0..n).all(finite) {
-        return Ok(pooling.run_into(&points, regions)?);
-    }
-    let keep: Vec<usize> = (0..n).filter(|&i| finite(i)).collect();
-    let pts: Vec<[f32; 3]> = keep
-        .iter()
-        .map(|&i| [floats[5 * i], floats[5 * i + 1], floats[5 * i + 2]])
-        .collect();
-    let mut sub = Vec::new();
-    let mut stats = pooling.run_into(&pts, &mut sub)?;
-    regions.clear();
-    regions.resize(n, -1);
-    for (&i, &r) in keep.iter().zip(&sub) {
-        regions[i] = r;
-    }
-    stats.points = n;
-    Ok(stats)
-}
-
-fn read_cached(path: &Path, n: usize) -> Option<Vec<i32>> {
-    let bytes = std::fs::read(path).ok()?;
-    (bytes.len() == 4 * n).then(|| {
-        bytes
-            .chunks_exact(4)
-            .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect()
-    })
 }
 
 /// Statistics recoverable from cached region ids alone (ground and rejection counts are not).
@@ -380,6 +350,7 @@ fn summarize(
     }
     serde_json::json!({
         "root": args.root.display().to_string(),
+        "dataset": args.dataset.kind().name(),
         "version": args.version,
         "cache_dir": dir.display().to_string(),
         "params_hash": format!("{hash:016x}"),
@@ -403,16 +374,6 @@ fn summarize(
         "gt_box_recall": if boxes > 0 { hits as f64 / boxes as f64 } else { f64::NAN },
         "region_purity_mean": if scored > 0 { purity / scored as f64 } else { f64::NAN },
     })
-}
-
-/// FNV-1a, 64 bits.
-fn fnv1a64(bytes: &[u8]) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for &b in bytes {
-        h ^= b as u64;
-        h = h.wrapping_mul(0x0100_0000_01b3);
-    }
-    h
 }
 
 /// A bird's-eye PNG: 1080 px for ±54 m, x up, y left.

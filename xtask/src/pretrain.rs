@@ -7,8 +7,9 @@
 //! and `summary.json`.
 //!
 //! Settings, later ones winning: `--preset` (or `--config FILE`), then the explicit flags (`--method`,
-//! `--epochs`, `--batch`, `--lr`, `--seed`, `--device`, `--data`, `--limit`, `--max-steps`), then every
-//! `--set key=value` (dotted keys of the TOML config, values in TOML syntax: `--set loss.prc_alpha=0.9`).
+//! `--epochs`, `--batch`, `--lr`, `--seed`, `--device`, `--data`/`--root`, `--dataset`, `--limit`,
+//! `--max-steps`), then every `--set key=value` (dotted keys of the TOML config, values in TOML syntax:
+//! `--set loss.prc_alpha=0.9`). `--dataset waymo --root DIR` adapts the preset to Waymo data first.
 //! `--print-config` prints the resolved config and exits. `--resume RUN` continues a stopped or interrupted
 //! run with the config stored in it (other settings are refused). `--device cuda:N` needs a build with the
 //! opt-in `cuda` feature (and the CUDA toolkit): `cargo run -p xtask --features cuda -- pretrain --device cuda:0`.
@@ -22,6 +23,8 @@ use calico_pretrain::{
     StepRecord,
 };
 use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::info::DatasetKind;
 
 /// Scenes of the built-in synthetic world (4 keyframes each).
 const SYNTHETIC_SCENES: usize = 6;
@@ -53,9 +56,14 @@ pub struct Args {
     /// Device: cpu or cuda:N (needs the `cuda` feature).
     #[arg(long, value_parser = parse_device)]
     device: Option<DeviceSpec>,
-    /// Dataset root (relative paths are taken from the workspace root).
-    #[arg(long)]
+    /// Dataset root (relative paths are taken from the workspace root); `--root` is the same.
+    #[arg(long, visible_alias = "root")]
     data: Option<PathBuf>,
+    /// Dataset format of the root: nuscenes or waymo (every `*.tfrecord` under the root). `waymo` also switches
+    /// to the Waymo pooling (ground at z = 0 of the vehicle frame) and pillar z range; see
+    /// `PretrainConfig::for_dataset`.
+    #[arg(long, value_enum)]
+    dataset: Option<DatasetKind>,
     /// Use only the first N keyframes.
     #[arg(long)]
     limit: Option<usize>,
@@ -98,6 +106,7 @@ impl Args {
             || self.seed.is_some()
             || self.device.is_some()
             || self.data.is_some()
+            || self.dataset.is_some()
             || self.limit.is_some()
             || self.max_steps.is_some()
             || !self.set.is_empty()
@@ -106,10 +115,19 @@ impl Args {
 
     /// The resolved config: preset or file, then flags, then `--set`.
     fn config(&self, root: &Path) -> anyhow::Result<PretrainConfig> {
-        let base = match &self.config {
+        let mut base = match &self.config {
             Some(p) => PretrainConfig::load(p)?,
             None => PretrainConfig::preset(self.preset),
         };
+        if let Some(kind) = self.dataset {
+            base = base.for_dataset(kind.kind());
+            let root_given = self.data.is_some()
+                || self.config.is_some()
+                || self.set.iter().any(|s| s.trim_start().starts_with("data.root"));
+            if kind == DatasetKind::Waymo && !root_given {
+                bail!("--dataset waymo needs --root DIR (a folder of *.tfrecord files)");
+            }
+        }
         let mut sets: Vec<String> = Vec::new();
         if let Some(m) = self.method {
             sets.push(format!("method = \"{}\"", m.name()));
@@ -168,7 +186,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             return Ok(());
         }
         let synthetic = root.join("data").join("synthetic");
-        if cfg.data.root == synthetic {
+        if cfg.data.root == synthetic && cfg.data.format == calico_data::DatasetKind::NuScenes {
             write_world(&cfg, &synthetic)?;
         }
         let run_dir = match &args.run {

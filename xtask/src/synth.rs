@@ -1,10 +1,14 @@
-//! `cargo xtask synth`: write the procedural driving world (calico-sim) as a genuine nuScenes v1.0 dataset.
+//! `cargo xtask synth`: write the procedural driving world (calico-sim) as a genuine nuScenes v1.0 dataset, or
+//! with `--format waymo` as a Waymo Open Dataset v1 folder (one TFRecord of `Frame` protos per segment; scenes
+//! are segments and `--keyframes-per-scene` counts its 10 Hz frames).
 
 use std::path::PathBuf;
 
 use anyhow::Context;
 use calico_sim::SimConfig;
 use calico_sim::config::CameraRate;
+
+use crate::info::DatasetKind;
 
 /// Which preset the options start from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -33,6 +37,10 @@ pub struct Args {
     /// Output folder (must be empty or not exist).
     #[arg(long)]
     pub out: PathBuf,
+    /// On-disk format: nuScenes v1.0 tables and blobs, or Waymo v1 TFRecords (`--version` and
+    /// `--camera-rate` do not apply to Waymo).
+    #[arg(long, value_enum, default_value_t = DatasetKind::Nuscenes)]
+    pub format: DatasetKind,
     /// Master seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -94,6 +102,9 @@ impl Args {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let cfg = args.config();
     cfg.validate()?;
+    if args.format == DatasetKind::Waymo {
+        return run_waymo(&args, &cfg);
+    }
     let total = calico_sim::work_units(&cfg);
     let bar = indicatif::ProgressBar::new(total);
     bar.set_style(
@@ -132,6 +143,63 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     println!("annotations per category: {}", per_cat.join(", "));
     if let Some(path) = &args.summary_json {
         let json = serde_json::json!({ "config": cfg, "summary": summary });
+        std::fs::write(path, serde_json::to_vec_pretty(&json)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// `cargo xtask synth --format waymo`.
+fn run_waymo(args: &Args, cfg: &SimConfig) -> anyhow::Result<()> {
+    if args.version.is_some() || args.camera_rate.is_some() {
+        anyhow::bail!("--version and --camera-rate apply to the nuScenes format only");
+    }
+    let bar = indicatif::ProgressBar::new(calico_sim::waymo_work_units(cfg));
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames ({per_sec}, eta {eta})",
+        )
+        .context("progress bar template")?,
+    );
+    let summary = calico_sim::generate_waymo(cfg, &args.out, &calico_sim::WaymoOptions::default(), &|n| {
+        bar.inc(n)
+    })
+    .with_context(|| {
+        format!(
+            "generating the synthetic Waymo dataset into {}",
+            args.out.display()
+        )
+    })?;
+    bar.finish_and_clear();
+    println!(
+        "wrote {} (waymo): {} segments, {} frames, {} lasers, {} cameras, {} laser labels",
+        summary.root.display(),
+        summary.files.len(),
+        summary.frames,
+        summary.lasers.len(),
+        summary.cameras.len(),
+        summary.labels_per_type.values().sum::<usize>()
+    );
+    println!(
+        "mean {:.0} points per frame (first return, all lasers); {:.2} s wall, {:.3} s per frame on {} threads",
+        summary.mean_points_per_frame,
+        summary.wall_s,
+        summary.wall_s / summary.frames.max(1) as f64,
+        rayon::current_num_threads()
+    );
+    let per_type: Vec<String> = summary
+        .labels_per_type
+        .iter()
+        .map(|(k, v)| format!("{k}: {v}"))
+        .collect();
+    println!("labels per type: {}", per_type.join(", "));
+    if let Some(path) = &args.summary_json {
+        let files: Vec<String> = summary.files.iter().map(|f| f.display().to_string()).collect();
+        let json = serde_json::json!({
+            "config": cfg,
+            "summary": {"files": files, "frames": summary.frames, "labels_per_type": summary.labels_per_type,
+                        "mean_points_per_frame": summary.mean_points_per_frame, "wall_s": summary.wall_s},
+        });
         std::fs::write(path, serde_json::to_vec_pretty(&json)?)
             .with_context(|| format!("writing {}", path.display()))?;
     }

@@ -162,6 +162,11 @@ fn bench(c: &mut Criterion) {
         let n = calico_data::waymo::TfRecordIndex::build(&file)
             .expect("index")
             .len();
+        let total = read_convert_file(&file, &mut converter, &mut points);
+        println!(
+            "WAYMO_BENCH_FILE: {n} frames, {:.1} points per frame (both returns, all lasers)",
+            total as f64 / n.max(1) as f64
+        );
         group.throughput(Throughput::Elements(n as u64));
         group.bench_function(format!("read_convert_env_file_{n}_frames"), |b| {
             b.iter(|| read_convert_file(&file, &mut converter, &mut points))

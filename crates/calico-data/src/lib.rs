@@ -7,8 +7,11 @@
 //!   (x, y, z, intensity, time lag), the [`CameraFrame`]s with intrinsics and extrinsics, and the
 //!   [`Annotation`] boxes ([`calico_geometry::Box3d`]) with a [`ClassLabel`].
 //! - [`SceneDataset`]: `len` + `get(index) -> Result<Sample>`, implemented by
-//!   [`nuscenes::NuScenesSplit`] (and the Waymo reader); [`LoadOptions`] says how many sweeps and whether
+//!   [`nuscenes::NuScenesSplit`] and [`waymo::WaymoDataset`]; [`LoadOptions`] says how many sweeps and whether
 //!   images are decoded.
+//! - [`open_dataset`]: a [`DatasetSpec`] (a [`DatasetKind`], root, version, split) opened as an [`AnyDataset`],
+//!   so callers handle nuScenes and Waymo with one type (per-call load options, label fractions by scene or
+//!   segment, and [`StoredKeyframe`]: the keyframe points as stored, for per-point caches).
 //! - [`nuscenes::Tables`]: the 13 nuScenes tables as serde structs, read and written atomically (the synthetic
 //!   world in calico-sim writes datasets with them); [`nuscenes::NuScenes`]: an opened dataset with every token
 //!   link checked at load; [`nuscenes::Split`]: official and `splits.json` splits;
@@ -57,11 +60,13 @@
 //! [`nuscenes::Tables`]), calico-models and calico-contrast (consume [`Sample`]s).
 #![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
 
+pub mod dataset;
 mod error;
 pub mod nuscenes;
 pub mod sample;
 pub mod waymo;
 
+pub use dataset::{AnyDataset, DatasetKind, DatasetSpec, StoredKeyframe, dataset_exists, open_dataset};
 pub use error::{Error, Result};
 pub use nuscenes::{DetectionClass, Tables};
 pub use sample::{

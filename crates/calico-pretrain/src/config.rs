@@ -10,6 +10,7 @@ use std::str::FromStr;
 
 use calico_cluster::PoolingConfig;
 use calico_contrast::{LossConfig, SamplerConfig, Shortfall};
+use calico_data::DatasetKind;
 use calico_geometry::BevAugmentationConfig;
 use calico_geometry::camera::{ImageAugMode, ImageAugmentationConfig};
 use calico_models::camera::CameraEncoderConfig;
@@ -211,9 +212,14 @@ impl DeviceSpec {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DataConfig {
-    /// Dataset root (the folder holding `samples/` and the table folder).
+    /// The on-disk format of `root` (`"nuscenes"`, the default when absent, or `"waymo"`: every `*.tfrecord`
+    /// under `root`, points and boxes in the vehicle frame).
+    #[serde(default)]
+    pub format: DatasetKind,
+    /// Dataset root (nuScenes: the folder holding `samples/` and the table folder; Waymo: searched recursively
+    /// for `*.tfrecord` files).
     pub root: PathBuf,
-    /// Table folder name (`v1.0-trainval`, `v1.0-mini`, ...).
+    /// Table folder name (`v1.0-trainval`, `v1.0-mini`, ...); unused for Waymo.
     pub version: String,
     /// LiDAR sweeps aggregated per keyframe, keyframe included (sweep points get region id -1 and are never
     /// sampled).
@@ -346,6 +352,7 @@ impl PretrainConfig {
             method: Method::Calico,
             device: DeviceSpec::Cpu,
             data: DataConfig {
+                format: DatasetKind::NuScenes,
                 root: PathBuf::from("data/nuscenes"),
                 version: "v1.0-trainval".into(),
                 sweeps: 10,
@@ -405,6 +412,7 @@ impl PretrainConfig {
             method: Method::Calico,
             device: DeviceSpec::Cpu,
             data: DataConfig {
+                format: DatasetKind::NuScenes,
                 root: PathBuf::from("data/synthetic"),
                 version: "v1.0-trainval".into(),
                 sweeps: 1,
@@ -481,6 +489,20 @@ impl PretrainConfig {
         })?;
         cfg.validate()?;
         Ok(cfg)
+    }
+
+    /// The config adapted to a dataset format: `data.format`, the format's default pooling
+    /// ([`crate::default_pooling`]: ground at z = 0 for Waymo's vehicle frame) and, for Waymo, the pillar z
+    /// range `[-2, 4]` m of the vehicle frame (mmdetection3d's Waymo range) instead of nuScenes' LiDAR-frame
+    /// `[-5, 3]` m. nuScenes leaves the config as it is apart from `data.format`.
+    pub fn for_dataset(&self, kind: DatasetKind) -> Self {
+        let mut cfg = self.clone();
+        cfg.data.format = kind;
+        if kind == DatasetKind::Waymo {
+            cfg.pooling = crate::regions::default_pooling(kind);
+            cfg.lidar.voxelize.z_range_m = [-2.0, 4.0];
+        }
+        cfg
     }
 
     /// The stage config that drives `stage`.

@@ -1,17 +1,19 @@
 //! The data path: keyframes with region ids, the per-stage typed batches, and the seed derivation that makes a
 //! batch a pure function of `(seed, stage, epoch, batch)`.
 //!
-//! [`PretrainData`] opens a nuScenes-format dataset and its [`RegionCache`]; [`PretrainData::keyframe`] loads
-//! one [`Keyframe`] (points in the keyframe LiDAR frame, one region id per keyframe point). [`build_batch`]
-//! turns the keyframes of one batch into a [`Batch`]: augmented views, sampled points, warped images and the
-//! camera geometry. Nothing in a batch depends on which thread built it or when.
+//! [`PretrainData`] opens the dataset of `data.format` (nuScenes or Waymo, through
+//! [`calico_data::open_dataset`]) and its [`RegionCache`]; [`PretrainData::keyframe`] loads one [`Keyframe`]
+//! (points in the keyframe LiDAR frame, the vehicle frame for Waymo, one region id per keyframe point).
+//! [`build_batch`] turns the keyframes of one batch into a [`Batch`]: augmented views, sampled points, warped
+//! images and the camera geometry (any number of cameras: six for nuScenes, five for Waymo). Nothing in a batch
+//! depends on which thread built it or when.
 
 use std::path::Path;
-use std::sync::Arc;
 
 use calico_contrast::{BevBox, SamplerConfig, Shortfall, random_grid_regions, sample_points};
-use calico_data::nuscenes::NuScenes;
-use calico_data::{CameraFrame, LoadOptions};
+use calico_data::{
+    AnyDataset, CameraFrame, DatasetKind, DatasetSpec, LoadOptions, SceneDataset, open_dataset,
+};
 use calico_geometry::{BevAugmentation, Box3d};
 use calico_models::camera::{CameraGeometry, CameraView, SampleGeometry};
 use rand::seq::SliceRandom;
@@ -40,9 +42,9 @@ pub struct Keyframe {
 }
 
 /// The keyframes of a run and their region ids.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct PretrainData {
-    nusc: Arc<NuScenes>,
+    dataset: AnyDataset,
     samples: Vec<usize>,
     cache: RegionCache,
     sweeps: usize,
@@ -52,8 +54,18 @@ pub struct PretrainData {
 impl PretrainData {
     /// Opens the dataset of `cfg.data` and the region cache of `cfg.pooling`.
     pub fn open(cfg: &PretrainConfig) -> Result<Self> {
-        let nusc = Arc::new(NuScenes::open(&cfg.data.root, &cfg.data.version)?);
-        let mut samples: Vec<usize> = nusc.ordered_samples().collect();
+        let dataset = open_dataset(&DatasetSpec {
+            kind: cfg.data.format,
+            root: cfg.data.root.clone(),
+            version: cfg.data.version.clone(),
+            split: None,
+            load: LoadOptions {
+                sweeps: cfg.data.sweeps,
+                min_distance_m: cfg.data.min_distance_m,
+                load_images: false,
+            },
+        })?;
+        let mut samples: Vec<usize> = (0..dataset.len()).collect();
         if let Some(n) = cfg.data.limit {
             samples.truncate(n);
         }
@@ -65,7 +77,7 @@ impl PretrainData {
         }
         let cache = RegionCache::open(&cfg.pool_cache_root(), &cfg.pooling)?;
         Ok(Self {
-            nusc,
+            dataset,
             samples,
             cache,
             sweeps: cfg.data.sweeps,
@@ -83,6 +95,11 @@ impl PretrainData {
         self.samples.is_empty()
     }
 
+    /// The format of the dataset.
+    pub fn kind(&self) -> DatasetKind {
+        self.dataset.kind()
+    }
+
     /// The region cache.
     pub fn cache(&self) -> &RegionCache {
         &self.cache
@@ -90,7 +107,7 @@ impl PretrainData {
 
     /// Pools every keyframe missing from the cache.
     pub fn ensure_regions(&self) -> Result<PoolReport> {
-        self.cache.ensure(&self.nusc, &self.samples)
+        self.cache.ensure(&self.dataset, &self.samples)
     }
 
     /// Loads keyframe `index` (0-based among the run's keyframes); `with_regions` reads the pooled ids
@@ -104,10 +121,15 @@ impl PretrainData {
             min_distance_m: self.min_distance_m,
             load_images: with_images,
         };
-        let s = self.nusc.load(sample, &options)?;
-        let regions = if with_regions {
-            let (file_ids, floats) = self.cache.regions(&self.nusc, sample)?;
-            let ids = kept_ids(&file_ids, &floats, self.min_distance_m);
+        let (s, stored) = if with_regions {
+            let (s, stored) = self.dataset.sample_and_stored(sample, &options)?;
+            (s, Some(stored))
+        } else {
+            (self.dataset.sample(sample, &options)?, None)
+        };
+        let regions = if let Some(stored) = stored {
+            let file_ids = self.cache.regions(&stored)?;
+            let ids = kept_ids(&file_ids, &stored, self.min_distance_m);
             if ids.len() != s.keyframe_points {
                 return Err(Error::RegionCache {
                     path: self.cache.dir().to_path_buf(),
@@ -441,9 +463,9 @@ fn scene_images(
     })
 }
 
-/// Whether `root/<version>/sample.json` exists (a dataset is there).
-pub fn dataset_exists(root: &Path, version: &str) -> bool {
-    root.join(version).join("sample.json").is_file()
+/// Whether a dataset of `kind` is at `root` (nuScenes: `root/<version>/sample.json`; Waymo: a `*.tfrecord`).
+pub fn dataset_exists(kind: DatasetKind, root: &Path, version: &str) -> bool {
+    calico_data::dataset_exists(kind, root, version)
 }
 
 #[cfg(test)]

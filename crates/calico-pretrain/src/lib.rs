@@ -7,7 +7,8 @@
 //!   [`PretrainConfig::nuscenes`], the paper's setup; dotted `key=value` overrides with
 //!   [`PretrainConfig::with_overrides`]). [`Method`] picks the stages ([`Stage`]): `calico` = PRC then RAD,
 //!   `prc`, `pointcontrast`, `plrc-grid`, `prc-bevdistill`, `simipu`.
-//! - [`PretrainData`] opens a nuScenes-format dataset and its [`RegionCache`] (the cache of `cargo xtask pool`,
+//! - [`PretrainData`] opens a nuScenes or Waymo dataset (`data.format`, [`PretrainConfig::for_dataset`]) and
+//!   its [`RegionCache`] (over [`PoolCache`], the one implementation of the cache `cargo xtask pool` writes,
 //!   filled on demand); [`build_batch`] makes the typed [`Batch`] of a step: two views with independent BEV
 //!   augmentations (PRC) or one transformation T3 (RAD) applied to the points, the sampled points and their
 //!   region ids, and for camera stages the images warped by their augmentation ([`warp_image`]) with the
@@ -69,7 +70,7 @@ pub use data::{
 };
 pub use error::{Error, Result};
 pub use pipeline::{RunSummary, ensure_synthetic_world, resume, run, synthetic_world_work};
-pub use regions::{PoolReport, RegionCache};
+pub use regions::{CACHE_FORMAT, PoolCache, PoolReport, RegionCache, default_pooling, fnv1a64, pool_stored};
 pub use train::{LossTerms, Observer, RunOptions, Silent, StageOutcome, StageSummary, StepRecord};
 pub use warp::{IMAGENET_MEAN, IMAGENET_STD, warp_image};
 

@@ -193,7 +193,7 @@ pub fn ensure_synthetic_world(
     seed: u64,
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<bool> {
-    if dataset_exists(root, version) {
+    if dataset_exists(calico_data::DatasetKind::NuScenes, root, version) {
         return Ok(false);
     }
     if root.exists()

@@ -1,35 +1,173 @@
-//! Semantic-pooling region ids per keyframe, read from the cache of `cargo xtask pool` and computed (then
-//! cached) on demand when absent.
+//! Semantic-pooling region ids per keyframe: the on-disk pool cache ([`PoolCache`], shared with
+//! `cargo xtask pool`) and the pre-training view of it ([`RegionCache`]), which computes and caches missing
+//! keyframes on demand, for any [`AnyDataset`].
 //!
-//! The cache layout is the one `cargo xtask pool` writes (`xtask/src/pool.rs`):
+//! Cache layout (one implementation, used by `cargo xtask pool` and by pre-training):
 //!
 //! ```text
-//! <cache>/<params-hash>/config.json               the PoolingConfig as pretty JSON
-//! <cache>/<params-hash>/<sample_data_token>.i32   one little-endian i32 per point of the keyframe
-//!                                                 LIDAR_TOP .pcd.bin, in file order (-1 semantic-less)
+//! <cache>/<params-hash>/config.json      the PoolingConfig as pretty JSON
+//! <cache>/<params-hash>/<key>.i32        one little-endian i32 per stored keyframe point, in storage order
+//!                                        (-1 semantic-less)
+//! <cache>/<params-hash>/manifest.json    written by `cargo xtask pool` only: dataset, counts, statistics
 //! ```
 //!
+//! `<key>` and the stored points are those of [`calico_data::StoredKeyframe`]: the nuScenes LIDAR_TOP
+//! `sample_data` token and its `.pcd.bin` in file order, or the Waymo `<context>_<timestamp_micros>` and the
+//! frame's converted points (all lasers, the reader's return selection) in the reader's order.
 //! `<params-hash>` is FNV-1a 64 (hex) of `"calico-pool-v1\n" + config JSON`, so a pooling config change starts
-//! a new cache and both writers share files. calico-cluster exposes the pooling but not the cache, so this is a
-//! private adapter that follows that layout exactly; points with a non-finite coordinate get -1, as there.
+//! a new cache. Points with a non-finite coordinate get -1.
 
 use std::path::{Path, PathBuf};
 
-use calico_cluster::{PoolingConfig, SemanticPooling, StridedPoints};
-use calico_data::nuscenes::lidar::read_pcd_bin_floats;
-use calico_data::nuscenes::{LIDAR_CHANNEL, NuScenes};
+use calico_cluster::GroundRemoval;
+use calico_cluster::{PoolingConfig, PoolingStats, SemanticPooling, StridedPoints};
+use calico_data::{AnyDataset, DatasetKind, StoredKeyframe};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result, io_err};
 
-/// Version tag of the cache format, part of the parameter hash (as in `cargo xtask pool`).
-const CACHE_FORMAT: &str = "calico-pool-v1";
+/// Version tag of the cache format, part of the parameter hash.
+pub const CACHE_FORMAT: &str = "calico-pool-v1";
 
-/// The region-id cache of one pooling config.
+/// The default pooling of a dataset format. nuScenes points are in the LIDAR_TOP frame (ground at about
+/// -1.84 m): the development code's values. Waymo points are in the vehicle frame (ground at z = 0): the same
+/// parameters with the sensor height set to 0 and the top-of-cluster limits moved up by the 1.841 m the
+/// nuScenes values are relative to (`min_top_z_m` 0.25 m, `max_top_z_m` 4.841 m above the ground); the
+/// ego-exclusion test stays centred on the frame origin (Waymo's rear axle, nuScenes' LiDAR).
+pub fn default_pooling(kind: DatasetKind) -> PoolingConfig {
+    let mut cfg = PoolingConfig::nuscenes();
+    if kind == DatasetKind::Waymo {
+        const NUSCENES_SENSOR_HEIGHT_M: f32 = 1.841;
+        if let GroundRemoval::Gpf(g) = &mut cfg.ground {
+            g.sensor_height_m = 0.0;
+        }
+        cfg.filter.min_top_z_m += NUSCENES_SENSOR_HEIGHT_M;
+        cfg.filter.max_top_z_m += NUSCENES_SENSOR_HEIGHT_M;
+    }
+    cfg
+}
+
+/// The files of one pooling config's cache.
+#[derive(Debug, Clone)]
+pub struct PoolCache {
+    dir: PathBuf,
+    hash: u64,
+    config: PoolingConfig,
+}
+
+impl PoolCache {
+    /// Opens (creating it if needed) the folder of `config` under `cache_root` and writes its `config.json`
+    /// when absent.
+    pub fn open(cache_root: &Path, config: &PoolingConfig) -> Result<Self> {
+        config.validate()?;
+        let json = serde_json::to_string_pretty(config)
+            .map_err(|e| Error::InvalidArgument(format!("pooling config does not serialise: {e}")))?;
+        let hash = fnv1a64(format!("{CACHE_FORMAT}\n{json}").as_bytes());
+        let dir = cache_root.join(format!("{hash:016x}"));
+        std::fs::create_dir_all(&dir).map_err(io_err("create folder", &dir))?;
+        let config_path = dir.join("config.json");
+        if !config_path.exists() {
+            calico_train::write_atomic(&config_path, json.as_bytes())?;
+        }
+        Ok(Self {
+            dir,
+            hash,
+            config: config.clone(),
+        })
+    }
+
+    /// The folder holding the `.i32` files.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// The parameter hash (the folder name).
+    pub fn hash(&self) -> u64 {
+        self.hash
+    }
+
+    /// The pooling config.
+    pub fn config(&self) -> &PoolingConfig {
+        &self.config
+    }
+
+    /// The id file of `key` (refused unless the key is a plain file name).
+    pub fn path_of(&self, key: &str) -> Result<PathBuf> {
+        if !calico_data::dataset::is_plain_key(key) {
+            return Err(Error::InvalidArgument(format!(
+                "keyframe key {key:?} is not a plain file name"
+            )));
+        }
+        Ok(self.dir.join(format!("{key}.i32")))
+    }
+
+    /// The cached ids of `key`: `None` when absent, an error when the file does not hold `n_points` ids.
+    pub fn read(&self, key: &str, n_points: usize) -> Result<Option<Vec<i32>>> {
+        let path = self.path_of(key)?;
+        let bytes = match std::fs::read(&path) {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(io_err("read", &path)(e)),
+        };
+        if bytes.len() != 4 * n_points {
+            return Err(Error::RegionCache {
+                path,
+                reason: format!(
+                    "{} bytes for a keyframe of {n_points} points (expected {}); the dataset changed since \
+                     it was pooled (re-pool with `cargo xtask pool --force`)",
+                    bytes.len(),
+                    4 * n_points
+                ),
+            });
+        }
+        Ok(Some(
+            bytes
+                .chunks_exact(4)
+                .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+        ))
+    }
+
+    /// Writes the ids of `key` atomically.
+    pub fn write(&self, key: &str, ids: &[i32]) -> Result<()> {
+        let path = self.path_of(key)?;
+        let bytes: Vec<u8> = ids.iter().flat_map(|r| r.to_le_bytes()).collect();
+        calico_train::write_atomic(&path, &bytes)?;
+        Ok(())
+    }
+}
+
+/// Pools the stored points (`[x, y, z, ..]` with stride 5); points with a non-finite coordinate get -1.
+pub fn pool_stored(
+    pooling: &mut SemanticPooling,
+    floats: &[f32],
+    regions: &mut Vec<i32>,
+) -> Result<PoolingStats> {
+    let n = floats.len() / 5;
+    let finite = |i: usize| floats[5 * i..5 * i + 3].iter().all(|v| v.is_finite());
+    if (0..n).all(finite) {
+        return Ok(pooling.run_into(&StridedPoints::new(floats, 5)?, regions)?);
+    }
+    let keep: Vec<usize> = (0..n).filter(|&i| finite(i)).collect();
+    let pts: Vec<[f32; 3]> = keep
+        .iter()
+        .map(|&i| [floats[5 * i], floats[5 * i + 1], floats[5 * i + 2]])
+        .collect();
+    let mut sub = Vec::new();
+    let mut stats = pooling.run_into(&pts, &mut sub)?;
+    regions.clear();
+    regions.resize(n, -1);
+    for (&i, &r) in keep.iter().zip(&sub) {
+        regions[i] = r;
+    }
+    stats.points = n;
+    Ok(stats)
+}
+
+/// The region-id cache of one pooling config, as pre-training uses it.
 #[derive(Debug, Clone)]
 pub struct RegionCache {
-    dir: PathBuf,
-    config: PoolingConfig,
+    cache: PoolCache,
 }
 
 /// What [`RegionCache::ensure`] did.
@@ -44,63 +182,38 @@ pub struct PoolReport {
 impl RegionCache {
     /// Opens (creating it if needed) the cache folder of `config` under `cache_root`.
     pub fn open(cache_root: &Path, config: &PoolingConfig) -> Result<Self> {
-        config.validate()?;
-        let json = serde_json::to_string_pretty(config)
-            .map_err(|e| Error::InvalidArgument(format!("pooling config does not serialise: {e}")))?;
-        let hash = fnv1a64(format!("{CACHE_FORMAT}\n{json}").as_bytes());
-        let dir = cache_root.join(format!("{hash:016x}"));
-        std::fs::create_dir_all(&dir).map_err(io_err("create folder", &dir))?;
-        let config_path = dir.join("config.json");
-        if !config_path.exists() {
-            calico_train::write_atomic(&config_path, json.as_bytes())?;
-        }
         Ok(Self {
-            dir,
-            config: config.clone(),
+            cache: PoolCache::open(cache_root, config)?,
         })
     }
 
     /// The folder holding the `.i32` files.
     pub fn dir(&self) -> &Path {
-        &self.dir
+        self.cache.dir()
     }
 
-    fn path_of(&self, nusc: &NuScenes, sample: usize) -> Result<(PathBuf, PathBuf)> {
-        let sd = nusc.keyframe(sample, LIDAR_CHANNEL)?;
-        let rec = &nusc.tables().sample_data[sd];
-        if rec.token.is_empty()
-            || !rec
-                .token
-                .chars()
-                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
-        {
-            return Err(Error::InvalidArgument(format!(
-                "sample_data token {:?} is not a plain file name",
-                rec.token
-            )));
-        }
-        let points = nusc.blob_path("sample_data", &rec.token, &rec.filename)?;
-        Ok((points, self.dir.join(format!("{}.i32", rec.token))))
+    /// The shared cache underneath.
+    pub fn pool_cache(&self) -> &PoolCache {
+        &self.cache
     }
 
-    /// Pools every keyframe of `samples` that is not cached yet (in parallel) and writes its ids.
-    pub fn ensure(&self, nusc: &NuScenes, samples: &[usize]) -> Result<PoolReport> {
-        let flags: Vec<bool> = samples
+    /// Pools every keyframe of `indices` (dataset indices) that is not cached yet, in parallel.
+    pub fn ensure(&self, dataset: &AnyDataset, indices: &[usize]) -> Result<PoolReport> {
+        let flags: Vec<bool> = indices
             .par_iter()
             .map_init(
-                || SemanticPooling::new(self.config.clone()),
-                |pooling, &sample| {
-                    let (points_path, ids_path) = self.path_of(nusc, sample)?;
-                    let floats = read_pcd_bin_floats(&points_path)?;
-                    if read_ids(&ids_path, floats.len() / 5)?.is_some() {
+                || SemanticPooling::new(self.cache.config().clone()),
+                |pooling, &index| {
+                    let stored = dataset.stored_keyframe(index)?;
+                    if self.cache.read(&stored.key, stored.len())?.is_some() {
                         return Ok(false);
                     }
                     let pooling = pooling
                         .as_mut()
                         .map_err(|e| Error::InvalidArgument(e.to_string()))?;
-                    let ids = pool_finite(pooling, &floats)?;
-                    let bytes: Vec<u8> = ids.iter().flat_map(|r| r.to_le_bytes()).collect();
-                    calico_train::write_atomic(&ids_path, &bytes)?;
+                    let mut ids = Vec::new();
+                    pool_stored(pooling, &stored.floats, &mut ids)?;
+                    self.cache.write(&stored.key, &ids)?;
                     Ok(true)
                 },
             )
@@ -112,92 +225,31 @@ impl RegionCache {
         })
     }
 
-    /// The region ids of `sample` (file order) and the raw `.pcd.bin` floats they align with; pools and caches
-    /// the keyframe if it is not cached yet.
-    pub fn regions(&self, nusc: &NuScenes, sample: usize) -> Result<(Vec<i32>, Vec<f32>)> {
-        let (points_path, ids_path) = self.path_of(nusc, sample)?;
-        let floats = read_pcd_bin_floats(&points_path)?;
-        if let Some(ids) = read_ids(&ids_path, floats.len() / 5)? {
-            return Ok((ids, floats));
+    /// The region ids (storage order) of a stored keyframe; pools and caches it if it is not cached yet.
+    pub fn regions(&self, stored: &StoredKeyframe) -> Result<Vec<i32>> {
+        if let Some(ids) = self.cache.read(&stored.key, stored.len())? {
+            return Ok(ids);
         }
-        let mut pooling = SemanticPooling::new(self.config.clone())?;
-        let ids = pool_finite(&mut pooling, &floats)?;
-        let bytes: Vec<u8> = ids.iter().flat_map(|r| r.to_le_bytes()).collect();
-        calico_train::write_atomic(&ids_path, &bytes)?;
-        Ok((ids, floats))
+        let mut pooling = SemanticPooling::new(self.cache.config().clone())?;
+        let mut ids = Vec::new();
+        pool_stored(&mut pooling, &stored.floats, &mut ids)?;
+        self.cache.write(&stored.key, &ids)?;
+        Ok(ids)
     }
 }
 
-/// Reads a cached id file; `None` when absent, an error when its length does not match the keyframe.
-fn read_ids(path: &Path, n_points: usize) -> Result<Option<Vec<i32>>> {
-    let bytes = match std::fs::read(path) {
-        Ok(b) => b,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-        Err(e) => {
-            return Err(Error::Io {
-                op: "read",
-                path: path.to_path_buf(),
-                source: e,
-            });
-        }
-    };
-    if bytes.len() != 4 * n_points {
-        return Err(Error::RegionCache {
-            path: path.to_path_buf(),
-            reason: format!(
-                "{} bytes for a keyframe of {n_points} points (expected {})",
-                bytes.len(),
-                4 * n_points
-            ),
-        });
-    }
-    Ok(Some(
-        bytes
-            .chunks_exact(4)
-            .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect(),
-    ))
-}
-
-/// Pools the finite points of a `.pcd.bin` buffer; points with a non-finite coordinate get -1.
-fn pool_finite(pooling: &mut SemanticPooling, floats: &[f32]) -> Result<Vec<i32>> {
-    let n = floats.len() / 5;
-    let finite = |i: usize| floats[5 * i..5 * i + 3].iter().all(|v| v.is_finite());
-    let mut regions = Vec::new();
-    if (0..n).all(finite) {
-        pooling.run_into(&StridedPoints::new(floats, 5)?, &mut regions)?;
-        return Ok(regions);
-    }
-    let keep: Vec<usize> = (0..n).filter(|&i| finite(i)).collect();
-    let pts: Vec<[f32; 3]> = keep
-        .iter()
-        .map(|&i| [floats[5 * i], floats[5 * i + 1], floats[5 * i + 2]])
-        .collect();
-    let mut sub = Vec::new();
-    pooling.run_into(&pts, &mut sub)?;
-    regions.resize(n, -1);
-    for (&i, &r) in keep.iter().zip(&sub) {
-        regions[i] = r;
-    }
-    Ok(regions)
-}
-
-/// The ids of the points the nuScenes reader keeps from a keyframe file (finite x, y, z, intensity and outside
-/// the `min_distance_m` square, the rule of `calico_data::nuscenes::lidar::transform_sweep`), in order.
-pub(crate) fn kept_ids(file_ids: &[i32], floats: &[f32], min_distance_m: f32) -> Vec<i32> {
-    floats
-        .chunks_exact(5)
+/// The ids of the points the reader keeps from a stored keyframe ([`StoredKeyframe::kept`]), in order.
+pub(crate) fn kept_ids(file_ids: &[i32], stored: &StoredKeyframe, min_distance_m: f32) -> Vec<i32> {
+    stored
+        .kept(min_distance_m)
         .zip(file_ids)
-        .filter(|(p, _)| {
-            let finite = p[..4].iter().all(|v| v.is_finite());
-            finite && !(p[0].abs() < min_distance_m && p[1].abs() < min_distance_m)
-        })
+        .filter(|(k, _)| *k)
         .map(|(_, &r)| r)
         .collect()
 }
 
 /// FNV-1a, 64 bits.
-fn fnv1a64(bytes: &[u8]) -> u64 {
+pub fn fnv1a64(bytes: &[u8]) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     for &b in bytes {
         h ^= b as u64;
@@ -212,35 +264,57 @@ mod tests {
 
     #[test]
     fn kept_ids_follow_the_readers_filter() {
-        let floats = [
-            0.5,
-            0.5,
-            0.0,
-            1.0,
-            0.0,
-            5.0,
-            0.0,
-            0.0,
-            1.0,
-            0.0,
-            f32::NAN,
-            9.0,
-            0.0,
-            1.0,
-            0.0,
-            0.0,
-            7.0,
-            1.0,
-            2.0,
-            0.0,
-        ];
-        assert_eq!(kept_ids(&[3, 4, 5, 6], &floats, 1.0), vec![4, 6]);
+        let stored = StoredKeyframe {
+            key: "k".into(),
+            floats: vec![
+                0.5,
+                0.5,
+                0.0,
+                1.0,
+                0.0,
+                5.0,
+                0.0,
+                0.0,
+                1.0,
+                0.0,
+                f32::NAN,
+                9.0,
+                0.0,
+                1.0,
+                0.0,
+                0.0,
+                7.0,
+                1.0,
+                2.0,
+                0.0,
+            ],
+            boxes: Vec::new(),
+        };
+        assert_eq!(kept_ids(&[3, 4, 5, 6], &stored, 1.0), vec![4, 6]);
     }
 
     #[test]
-    fn hash_matches_the_pool_command_format() {
-        // The same function as xtask/src/pool.rs; a known value guards against accidental changes.
+    fn hash_is_stable() {
+        // A known value guards against accidental changes of the cache folder names.
         assert_eq!(fnv1a64(b""), 0xcbf2_9ce4_8422_2325);
         assert_eq!(fnv1a64(b"a"), 0xaf63_dc4c_8601_ec8c);
+    }
+
+    #[test]
+    fn cache_files_round_trip_and_refuse_bad_keys_and_lengths() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = PoolingConfig::nuscenes();
+        let cache = PoolCache::open(dir.path(), &cfg).unwrap();
+        assert_eq!(cache.dir(), dir.path().join(format!("{:016x}", cache.hash())));
+        assert!(cache.dir().join("config.json").is_file());
+        assert_eq!(cache.read("abc", 3).unwrap(), None);
+        cache.write("abc", &[1, -1, 7]).unwrap();
+        assert_eq!(cache.read("abc", 3).unwrap(), Some(vec![1, -1, 7]));
+        assert!(matches!(cache.read("abc", 4), Err(Error::RegionCache { .. })));
+        assert!(cache.write("../x", &[1]).is_err() && cache.path_of("a/b").is_err());
+        // Another config is another folder; the Waymo default differs from the nuScenes one.
+        let waymo = PoolCache::open(dir.path(), &default_pooling(DatasetKind::Waymo)).unwrap();
+        assert_ne!(waymo.dir(), cache.dir());
+        assert_eq!(default_pooling(DatasetKind::NuScenes), cfg);
     }
 }

@@ -1,5 +1,5 @@
 //! A procedural driving world that writes a genuine nuScenes v1.0 dataset (tables, LiDAR sweeps, camera
-//! images, semantic-prior maps and map-expansion layers) deterministically from a seed.
+//! images, semantic-prior maps and map-expansion layers) or Waymo v1 TFRecords, deterministically from a seed.
 //!
 //! # Overview
 //!
@@ -16,6 +16,9 @@
 //! - [`lidar::LidarModel`] casts 32 x 1084 rays a sweep (20 Hz, 2 Hz keyframes) and [`camera::CameraModel`]
 //!   renders the six nuScenes cameras, both with parry3d against a per-instant [`raycast::Scene`].
 //! - [`generate`] writes the dataset and returns a [`Summary`] with the ground truth of every keyframe.
+//! - [`generate_waymo`] writes the same worlds as a Waymo Open Dataset v1 folder instead ([`waymo`]: one
+//!   TFRecord of `Frame` protos per segment, five lasers as range images cast through the official pixel
+//!   centres, five cameras with Waymo calibrations, laser labels) and returns a [`WaymoSummary`].
 //!
 //! Key design decision: the simulator writes files, not tensors. Everything downstream (the calico-data
 //! reader, nuscenes-devkit, BEVFusion-style tools) reads the synthetic data through the same on-disk format
@@ -80,9 +83,11 @@ pub mod rng;
 mod scene_gen;
 pub mod timeline;
 pub mod traffic;
+pub mod waymo;
 pub mod world;
 
 pub use config::SimConfig;
 pub use dataset::{KeyframeTruth, Summary, generate, work_units};
 pub use error::{Error, Result};
 pub use scene_gen::{LIDAR_ROTATION_WXYZ, LIDAR_TRANSLATION_M};
+pub use waymo::{WaymoOptions, WaymoSummary, generate_waymo, waymo_work_units};

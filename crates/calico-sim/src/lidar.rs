@@ -59,6 +59,23 @@ impl LidarModel {
         }
     }
 
+    /// A model with explicit unit ray directions in the sensor frame, `beams_per_firing` consecutive rays per
+    /// firing (a point's ring index is its ray's position within the firing); range and noise as `cfg`.
+    /// Used by the Waymo writer, whose rays go through the range-image pixel centres.
+    pub fn from_directions(
+        dirs: Vec<Vec3>,
+        beams_per_firing: usize,
+        max_range_m: f32,
+        range_noise_m: f32,
+    ) -> Self {
+        LidarModel {
+            dirs,
+            beams: beams_per_firing.max(1),
+            max_range_m,
+            noise_m: range_noise_m,
+        }
+    }
+
     /// Rays per sweep.
     pub fn rays(&self) -> usize {
         self.dirs.len()

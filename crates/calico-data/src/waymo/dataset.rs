@@ -181,6 +181,28 @@ impl WaymoDataset {
         })
     }
 
+    /// The label-fraction subset of this dataset: every `k`-th of its segments (`k = round(1 / fraction)`,
+    /// starting with the first), without re-reading any file.
+    pub fn label_fraction(&self, fraction: f64) -> Result<WaymoDataset> {
+        let k = WaymoConfig::label_fraction(fraction)?.segment_stride;
+        let mut files = Vec::new();
+        let mut frames = Vec::new();
+        for index in self.files.iter().step_by(k) {
+            frames.extend((0..index.len()).map(|r| (files.len(), r)));
+            files.push(index.clone());
+        }
+        Ok(Self {
+            root: self.root.clone(),
+            files,
+            frames,
+            config: WaymoConfig {
+                segment_stride: self.config.segment_stride * k,
+                ..self.config.clone()
+            },
+            converters: Mutex::new(Vec::new()),
+        })
+    }
+
     /// The root folder.
     pub fn root(&self) -> &Path {
         &self.root

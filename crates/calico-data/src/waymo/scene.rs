@@ -7,7 +7,8 @@
 //! own pose and the frame pose. With `sweeps > 1`, the points of up to `sweeps - 1` previous frames of the same
 //! segment (file) are appended, moved into the keyframe's vehicle frame through the global frame, with
 //! `time_lag_s = (t_key - t_prev) * 1e-6`. Close-point removal (`min_distance_m`, square as the devkit's) is
-//! applied in each sweep's own vehicle frame, the Waymo counterpart of the sensor frame.
+//! applied in each sweep's own vehicle frame, the Waymo counterpart of the sensor frame; points with a
+//! non-finite coordinate or intensity are dropped, as the nuScenes reader does.
 
 use calico_geometry::frames::transform_point;
 use nalgebra::{Isometry3, Point3};
@@ -41,7 +42,7 @@ fn push_points(
 ) {
     let identity = lag_s == 0.0;
     for p in &frame.points {
-        if p.x_m.abs() < d && p.y_m.abs() < d {
+        if !crate::dataset::keeps_point(&[p.x_m, p.y_m, p.z_m, p.intensity], d) {
             continue;
         }
         let q = Point3::new(p.x_m, p.y_m, p.z_m);
@@ -121,6 +122,11 @@ fn annotations(frame: &WaymoFrame) -> Vec<Annotation> {
 impl WaymoDataset {
     /// Builds the calico sample of frame `index` with explicit load options.
     pub fn sample(&self, index: usize, load: &LoadOptions) -> Result<Sample> {
+        self.sample_and_frame(index, load).map(|(s, _)| s)
+    }
+
+    /// [`WaymoDataset::sample`] and the decoded keyframe it was built from (one conversion for both).
+    pub fn sample_and_frame(&self, index: usize, load: &LoadOptions) -> Result<(Sample, WaymoFrame)> {
         if load.sweeps == 0 {
             return Err(Error::InvalidArgument(
                 "sweeps must be at least 1 (it includes the keyframe)".to_string(),
@@ -156,7 +162,7 @@ impl WaymoDataset {
         } else {
             Vec::new()
         };
-        Ok(Sample {
+        let sample = Sample {
             token: format!("{}_{}", key.context_name, key.timestamp_micros),
             scene_name: key.context_name.clone(),
             timestamp_us: key.timestamp_micros,
@@ -166,7 +172,8 @@ impl WaymoDataset {
             global_from_ego: key.global_from_vehicle,
             cameras,
             annotations: annotations(&key),
-        })
+        };
+        Ok((sample, key))
     }
 }
 

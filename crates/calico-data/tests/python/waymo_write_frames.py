@@ -7,10 +7,13 @@ The reference points come from a numpy port of the official conversion
 computed from the frames as parsed back from the serialized bytes. It follows the official functions step by step
 (in float64; the official TF code runs in float32).
 
-Usage: waymo_write_frames.py OUT_DIR [--frames N] [--size test|real] [--seed S]
+Usage: waymo_write_frames.py OUT_DIR [--frames N] [--size test|real] [--seed S] [--camera-projections]
 Writes OUT_DIR/segment-synthetic_<seed>.tfrecord, OUT_DIR/expected.json and OUT_DIR/points_<i>.f64 (N x 9 float64
 rows: x, y, z, range, intensity, elongation, nlz, laser, return_index; first returns of all lasers sorted by laser
-name, then second returns). With --no-reference only the tfrecord is written.
+name, then second returns). With --no-reference only the tfrecord is written. --camera-projections also writes
+random `camera_projection_compressed` matrices for both returns (real files have them, and the official TF
+conversion `frame_utils.convert_range_image_to_point_cloud` needs them), drawn from a separate generator so the
+rest of the frames does not change.
 """
 
 import argparse
@@ -61,6 +64,21 @@ def transform(rpy, t):
     m[:3, :3] = rot_rpy(*rpy)
     m[:3, 3] = t
     return m
+
+
+def matrix_int32(arr):
+    m = dataset_pb2.MatrixInt32()
+    m.data.extend(arr.astype(np.int32).ravel().tolist())
+    m.shape.dims.extend(arr.shape)
+    return zlib.compress(m.SerializeToString())
+
+
+def camera_projection(rng, h, w):
+    cp = np.zeros((h, w, 6), np.int32)
+    cp[..., 0] = rng.integers(0, 6, (h, w))
+    cp[..., 1] = rng.integers(0, 1920, (h, w))
+    cp[..., 2] = rng.integers(0, 1280, (h, w))
+    return cp
 
 
 def matrix_float(arr):
@@ -165,7 +183,7 @@ def add_labels(rng, frame):
         lab.num_top_lidar_points_in_box = npts // 2
 
 
-def build_frame(rng, index, sizes, img_size, context):
+def build_frame(rng, index, sizes, img_size, context, cp_rng=None):
     frame = dataset_pb2.Frame()
     frame.context.name = context
     frame.timestamp_micros = 1_550_000_000_000_000 + index * 100_000
@@ -182,6 +200,9 @@ def build_frame(rng, index, sizes, img_size, context):
         laser.ri_return2.range_image_compressed = matrix_float(range_image(rng, h, w))
         if name == 1:
             laser.ri_return1.range_image_pose_compressed = matrix_float(top_pixel_pose(frame_rpy, frame_t, h, w))
+        if cp_rng is not None:
+            laser.ri_return1.camera_projection_compressed = matrix_int32(camera_projection(cp_rng, h, w))
+            laser.ri_return2.camera_projection_compressed = matrix_int32(camera_projection(cp_rng, h, w))
     add_cameras(rng, frame, frame_pose, img_size)
     add_labels(rng, frame)
     return frame
@@ -326,6 +347,7 @@ def main():
     ap.add_argument("--size", choices=["test", "real"], default="test")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--no-reference", action="store_true")
+    ap.add_argument("--camera-projections", action="store_true")
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     if args.size == "real":
@@ -335,7 +357,9 @@ def main():
         sizes = {1: (16, 180), 2: (10, 40), 3: (10, 40), 4: (10, 40), 5: (10, 40)}
         img_size = (64, 48)
     context = f"synthetic_{args.seed}"
-    records = [build_frame(rng, i, sizes, img_size, context).SerializeToString() for i in range(args.frames)]
+    cp_rng = np.random.default_rng(args.seed + 1_000_003) if args.camera_projections else None
+    records = [build_frame(rng, i, sizes, img_size, context, cp_rng).SerializeToString()
+               for i in range(args.frames)]
     write_tfrecord(f"{args.out}/segment-{context}.tfrecord", records)
     if args.no_reference:
         return
