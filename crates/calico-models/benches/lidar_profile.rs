@@ -217,8 +217,9 @@ fn bench_ops(steps: usize) -> calico_models::Result<()> {
         momentum: 0.01,
     };
     let bn = candle_nn::batch_norm(32, bn_cfg, vb.pp("bn"))?;
-    let fused = calico_models::lidar::BatchNormRelu::new(32, bn_cfg, vb.pp("fused"))?;
-    let gemm_conv = calico_models::lidar::Conv2dGemm::new_no_bias(
+    let fused =
+        calico_models::nn::BatchNorm2d::new(32, calico_models::nn::BatchNormConfig::bev(), vb.pp("fused"))?;
+    let gemm_conv = calico_models::nn::Conv2d::new_no_bias(
         32,
         32,
         3,
@@ -240,7 +241,7 @@ fn bench_ops(steps: usize) -> calico_models::Result<()> {
         ),
         ("relu 32 @128x128", Box::new(|t: &Tensor| t.relu())),
         (
-            "Conv2dGemm 3x3 32->32 @128x128",
+            "calico nn::Conv2d 3x3 32->32 @128x128",
             Box::new(|t: &Tensor| {
                 gemm_conv
                     .forward(t)
@@ -252,10 +253,10 @@ fn bench_ops(steps: usize) -> calico_models::Result<()> {
             Box::new(|t: &Tensor| candle_nn::ModuleT::forward_t(&bn, t, true)?.relu()),
         ),
         (
-            "fused BatchNormRelu(train) 32 @128x128",
+            "calico nn::BatchNorm2d + relu (train) 32 @128x128",
             Box::new(|t: &Tensor| {
                 fused
-                    .forward_t(t, true)
+                    .forward_relu_t(t, true)
                     .map_err(|e| candle_core::Error::Msg(e.to_string()))
             }),
         ),

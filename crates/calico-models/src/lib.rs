@@ -12,7 +12,8 @@
 //!   contrasts (384 ch on 128×128 @ 0.8 m in the nuScenes preset).
 //! - [`camera`]: [`camera::CameraEncoder`] = ResNet-18/50 or Swin-T, `GeneralizedLSSFPN`, and the
 //!   LSS view transform (depth bins, frustum geometry that undoes the image augmentation and applies
-//!   the BEV augmentation, BEV pooling by `index_add`); its output is the student map of RAD.
+//!   the BEV augmentation, BEV pooling: on the CPU one fused lift + pool custom op, elsewhere an
+//!   outer product + `index_add`); its output is the student map of RAD.
 //! - [`fuser::ConvFuser`] (concat → 3×3 conv → BN → ReLU) and [`decoder::BevDecoder`] (SECOND +
 //!   SECONDFPN).
 //! - [`heads`]: [`heads::TransFusionHead`] (heatmap-initialised queries, one transformer decoder
@@ -33,8 +34,9 @@
 //! kernel ≠ stride pooling, and its `scatter_add` backward fails for pillar → grid; so the heads use a
 //! hand-written LayerNorm and the generic softmax, the scatter and LSS pooling use `index_add`, and
 //! every module has a test asserting that *every* variable receives a non-zero gradient. For CPU
-//! speed, batch norm + ReLU is one fused custom op ([`lidar::BatchNormRelu`], parallel over
-//! channels, own backward) and kernel = stride transposed convolutions run as a GEMM.
+//! speed, every conv is one custom op (`im2col` + GEMM with its own GEMM + `col2im` backward,
+//! [`nn::Conv2d`]), batch norm + ReLU is one fused custom op with its own backward
+//! ([`nn::BatchNorm2d`]), and kernel = stride transposed convolutions run as a GEMM.
 //!
 //! # Example
 //!

@@ -289,3 +289,67 @@ fn bev_pool_equals_brute_force_sum() {
         assert!((g - w).abs() < 1e-4, "{g} vs {w}");
     }
 }
+
+#[test]
+fn fused_lift_pool_equals_the_composed_ops_forward_and_backward() {
+    let cfg = LssConfig::tiny();
+    let vm = VarMap::new();
+    let lss = LssTransform::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    let (_, iaug) = image_augs().pop().unwrap();
+    let mut iaug = iaug;
+    // The tiny preset's 64x176 network input.
+    iaug.resize = 0.11;
+    iaug.resize_dims_wh_px = [176, 99];
+    iaug.crop_px = [0, 35, 176, 99];
+    let sample = |yaws: &[f64], aug: &BevAugmentation| {
+        let views = yaws.iter().map(|&y| CameraView::new(&camera(y), &iaug)).collect();
+        SampleGeometry::new(views, aug)
+    };
+    let augs = bev_augs();
+    let geo = CameraGeometry {
+        samples: vec![sample(&[0.0, 2.0], &augs[0].1), sample(&[-1.0, 3.0], &augs[1].1)],
+    };
+    let idx = frustum_indices(lss.frustum(), &cfg.grid, &geo).unwrap();
+    assert!(
+        idx.kept > 100 && idx.kept < idx.voxel.len(),
+        "{} of {} kept",
+        idx.kept,
+        idx.voxel.len()
+    );
+    let (d, c) = (lss.frustum().depth_bins(), cfg.out_channels);
+    let seeded = |shape: &[usize], seed: u64| {
+        let n: usize = shape.iter().product();
+        let v: Vec<f32> = (0..n)
+            .map(|i| (((i as u64 * 2654435761 + seed * 97) % 1000) as f32) / 500.0 - 1.0)
+            .collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    };
+    let depth = candle_core::Var::from_tensor(&seeded(&[4, d, 8, 22], 1)).unwrap();
+    let ctx = candle_core::Var::from_tensor(&seeded(&[4, c, 8, 22], 2)).unwrap();
+    let fused = lss
+        .pool_indexed(depth.as_tensor(), ctx.as_tensor(), &idx, 2)
+        .unwrap();
+    let composed = lss
+        .pool_indexed_composed(depth.as_tensor(), ctx.as_tensor(), &idx, 2)
+        .unwrap();
+    assert_eq!(fused.dims(), &[2, c, 128, 128]);
+    let diff = |a: &Tensor, b: &Tensor| {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    assert!(diff(&fused, &composed) < 1e-5);
+    let r = seeded(fused.dims(), 3);
+    let ga = (&fused * &r).unwrap().sum_all().unwrap().backward().unwrap();
+    let gb = (&composed * &r).unwrap().sum_all().unwrap().backward().unwrap();
+    for v in [&depth, &ctx] {
+        let (a, b) = (ga.get(v.as_tensor()).unwrap(), gb.get(v.as_tensor()).unwrap());
+        assert!(b.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() > 0.1);
+        assert!(diff(a, b) < 1e-4, "gradient of {:?}", v.dims());
+    }
+}

@@ -5,7 +5,9 @@
 //! parallel over samples x cameras) and handed to candle as a `u32` tensor. Pooling is then a single
 //! differentiable `index_add` along the point axis of a channel-last `(points, c)` feature matrix:
 //! no per-point loop ever touches tensor data, and duplicates accumulate (no sort, no cumsum).
-//! Out-of-range points go to one extra "dropped" row that is cut off afterwards.
+//! Out-of-range points go to one extra "dropped" row that is cut off afterwards. This is the
+//! composed (reference, off-CPU) path; on the CPU `LssTransform` uses the fused lift + pool op of
+//! `lift_pool.rs`, which never materialises the `(points, c)` matrix.
 
 use candle_core::Tensor;
 use rayon::prelude::*;

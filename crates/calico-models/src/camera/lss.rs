@@ -2,16 +2,20 @@
 //!
 //! `depthnet` (1x1 conv) -> `D` depth logits + `C` context channels; softmax over depth; the outer
 //! product lifts each feature pixel into `D` frustum points; [`frustum_indices`] places every point
-//! in the augmented LiDAR frame's voxel grid; [`bev_pool`] sums them per voxel (z collapsed into
-//! channels); a conv block downsamples the BEV map. Names: `depthnet.{weight,bias}`,
+//! in the augmented LiDAR frame's voxel grid; the points are summed per voxel (z collapsed into
+//! channels) by one fused lift + pool custom op on the CPU (`lift_pool.rs`, no frustum tensor), or
+//! by the outer product + [`bev_pool`] elsewhere; a conv block downsamples the BEV map. Names: `depthnet.{weight,bias}`,
 //! `downsample.{0,3,6}.weight` (convs) and `downsample.{1,4,7}.*` (BNs).
 
-use candle_core::Tensor;
+use std::sync::Arc;
+
+use candle_core::{DType, Tensor};
 use candle_nn::{Conv2dConfig, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use super::bev_pool::{Frustum, FrustumIndices, PoolGrid, bev_pool, frustum_indices};
 use super::geometry::CameraGeometry;
+use super::lift_pool::LiftPool;
 use crate::nn::{BatchNorm2d, BatchNormConfig, Conv2d, softmax};
 use crate::{Error, Result};
 
@@ -208,16 +212,55 @@ impl LssTransform {
                 self.cfg.feature_size_hw
             )));
         }
-        let voxel = Tensor::from_slice(&idx.voxel, points, depth.device())?;
-        // Channel-last outer product, built directly in (bn, d, fh, fw, c) order: only the small
-        // context map is transposed, and the pooled grid once at the end.
-        let ctx = context.permute((0, 2, 3, 1))?.unsqueeze(1)?; // (bn, 1, fh, fw, c)
-        let feats = depth.unsqueeze(4)?.broadcast_mul(&ctx)?; // (bn, d, fh, fw, c)
-        let feats = feats.reshape((points, c))?;
-        let bev = bev_pool(&feats, &voxel, idx.n_voxels)?; // (b * nz * nx * ny, c)
+        let fused = depth.device().is_cpu() && depth.dtype() == DType::F32 && context.dtype() == DType::F32;
+        let ctx = context.permute((0, 2, 3, 1))?.contiguous()?; // (bn, fh, fw, c), small
+        let bev = if fused {
+            // One op: no (bn, d, fh, fw, c) frustum tensor, no index_add (see `lift_pool.rs`).
+            let op = LiftPool {
+                voxel: Arc::new(idx.voxel.clone()),
+                n_voxels: idx.n_voxels,
+                d,
+                hw: fh * fw,
+            };
+            depth.contiguous()?.apply_op2(&ctx, op)? // (b * nz * nx * ny, c)
+        } else {
+            self.pool_composed(depth, &ctx, idx)?
+        };
         let bev = bev.reshape((b, nz, nx, ny, c))?.permute((0, 1, 4, 2, 3))?; // (b, nz, c, nx, ny)
         let bev = bev.contiguous()?;
         Ok(bev.reshape((b, nz * c, nx, ny))?)
+    }
+
+    /// The composed pooling (outer product, then [`bev_pool`]); the reference of the fused op and
+    /// the path off the CPU.
+    ///
+    /// # Shapes
+    /// `depth: (bn, d, fh, fw)`, `ctx: (bn, fh, fw, c)` channel-last -> `(n_voxels, c)`
+    fn pool_composed(&self, depth: &Tensor, ctx: &Tensor, idx: &FrustumIndices) -> Result<Tensor> {
+        let (bn, d, fh, fw) = depth.dims4()?;
+        let c = ctx.dim(3)?;
+        let points = bn * d * fh * fw;
+        let voxel = Tensor::from_slice(&idx.voxel, points, depth.device())?;
+        // Channel-last outer product, built directly in (bn, d, fh, fw, c) order.
+        let feats = depth.unsqueeze(4)?.broadcast_mul(&ctx.unsqueeze(1)?)?; // (bn, d, fh, fw, c)
+        bev_pool(&feats.reshape((points, c))?, &voxel, idx.n_voxels)
+    }
+
+    /// [`LssTransform::pool_indexed`] through the composed candle ops (outer product + `index_add`)
+    /// whatever the device: the reference the fused CPU op is tested against.
+    pub fn pool_indexed_composed(
+        &self,
+        depth: &Tensor,
+        context: &Tensor,
+        idx: &FrustumIndices,
+        b: usize,
+    ) -> Result<Tensor> {
+        let [nx, ny, nz] = self.cfg.grid.dims()?;
+        let c = context.dim(1)?;
+        let ctx = context.permute((0, 2, 3, 1))?.contiguous()?;
+        let bev = self.pool_composed(depth, &ctx, idx)?;
+        let bev = bev.reshape((b, nz, nx, ny, c))?.permute((0, 1, 4, 2, 3))?;
+        Ok(bev.contiguous()?.reshape((b, nz * c, nx, ny))?)
     }
 
     /// The conv block after pooling (identity when `downsample == 1`).

@@ -7,6 +7,7 @@
 
 mod bev_pool;
 mod geometry;
+mod lift_pool;
 mod lss;
 mod lss_fpn;
 mod resnet;
@@ -65,7 +66,7 @@ pub struct CameraEncoderConfig {
 }
 
 impl CameraEncoderConfig {
-    /// BEVFusion's camera branch: Swin-T, `GeneralizedLSSFPN` [192,384,768] -> 256, LSS with D = 118,
+    /// BEVFusion's camera branch: Swin-T, `GeneralizedLSSFPN` `[192, 384, 768]` -> 256, LSS with D = 118,
     /// 256x704 images, 80-channel BEV of 128x128 @ 0.8 m over +-51.2 m.
     pub fn nuscenes() -> Self {
         Self {

@@ -8,7 +8,7 @@
 //! replace candle-nn's gradient-less fused versions.
 
 use candle_core::{D, Tensor};
-use candle_nn::{Conv2d, Conv2dConfig, Linear, Module, VarBuilder};
+use candle_nn::{Conv2dConfig, Linear, Module, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use crate::nn::{DropPath, LayerNorm, softmax};
@@ -39,8 +39,8 @@ pub struct SwinConfig {
 }
 
 impl SwinConfig {
-    /// Swin-T as in BEVFusion: embed 96, depths [2,2,6,2], heads [3,6,12,24], window 7, mlp ratio 4,
-    /// drop path 0.2, out indices [1,2,3] (192/384/768 channels, strides 8/16/32).
+    /// Swin-T as in BEVFusion: embed 96, depths `[2, 2, 6, 2]`, heads `[3, 6, 12, 24]`, window 7, mlp ratio 4,
+    /// drop path 0.2, out indices `[1, 2, 3]` (192/384/768 channels, strides 8/16/32).
     pub fn swin_t() -> Self {
         Self {
             embed_dim: 96,
@@ -55,7 +55,7 @@ impl SwinConfig {
         }
     }
 
-    /// A two-blocks-per-stage-at-most Swin for CPU tests: embed 16, depths [1,2,1,1], window 4.
+    /// A two-blocks-per-stage-at-most Swin for CPU tests: embed 16, depths `[1, 2, 1, 1]`, window 4.
     pub fn tiny() -> Self {
         Self {
             embed_dim: 16,
@@ -350,7 +350,7 @@ impl PatchMerging {
 /// The Swin backbone returning `(b, c_i, h_i, w_i)` maps of the configured stages.
 #[derive(Debug)]
 pub struct Swin {
-    patch_proj: Conv2d,
+    patch_proj: crate::nn::Conv2d,
     patch_norm: LayerNorm,
     stages: Vec<(Vec<SwinBlock>, Option<PatchMerging>)>,
     out_norms: Vec<(usize, LayerNorm)>,
@@ -365,7 +365,8 @@ impl Swin {
             stride: cfg.patch_size,
             ..Default::default()
         };
-        let patch_proj = candle_nn::conv2d(3, cfg.embed_dim, cfg.patch_size, conv_cfg, pe.pp("projection"))?;
+        let patch_proj =
+            crate::nn::Conv2d::new(3, cfg.embed_dim, cfg.patch_size, conv_cfg, pe.pp("projection"))?;
         let patch_norm = LayerNorm::new(cfg.embed_dim, 1e-5, pe.pp("norm"))?;
         let total: usize = cfg.depths.iter().sum();
         let dpr = |k: usize| {

@@ -8,21 +8,16 @@
 use std::sync::Mutex;
 
 use candle_core::{D, Module, Tensor};
-use candle_nn::{BatchNormConfig, Conv2dConfig, VarBuilder};
+use candle_nn::{Conv2dConfig, VarBuilder};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::lidar::{BatchNormRelu, Conv2dGemm};
+use crate::nn::{BatchNorm2d, BatchNormConfig, Conv2d};
 use crate::{Error, Result};
 
 /// BatchNorm of mmcv's default `BN1d`/`BN2d` (eps 1e-5, momentum 0.1).
 pub(crate) fn default_bn() -> BatchNormConfig {
-    BatchNormConfig {
-        eps: 1e-5,
-        remove_mean: true,
-        affine: true,
-        momentum: 0.1,
-    }
+    BatchNormConfig::default()
 }
 
 /// PyTorch `Conv1d(c_in, c_out, 1)` applied to token-major input: `y = x Wᵀ + b`.
@@ -85,9 +80,9 @@ impl Conv1x1 {
 }
 
 /// BatchNorm1d + ReLU over token-major input `(b, n, c)` (statistics over `b·n`).
-pub(crate) fn bn_relu_tokens(bn: &BatchNormRelu, x: &Tensor, train: bool) -> Result<Tensor> {
+pub(crate) fn bn_relu_tokens(bn: &BatchNorm2d, x: &Tensor, train: bool) -> Result<Tensor> {
     let (b, n, c) = x.dims3()?;
-    bn.forward_t(&x.reshape((b * n, c))?, train)?
+    bn.forward_relu_t(&x.reshape((b * n, c))?, train)?
         .reshape((b, n, c))
         .map_err(Into::into)
 }
@@ -96,13 +91,13 @@ pub(crate) fn bn_relu_tokens(bn: &BatchNormRelu, x: &Tensor, train: bool) -> Res
 #[derive(Debug, Clone)]
 pub(crate) struct ConvModule1d {
     conv: Conv1x1,
-    bn: BatchNormRelu,
+    bn: BatchNorm2d,
 }
 
 impl ConvModule1d {
     pub(crate) fn new(c_in: usize, c_out: usize, vb: VarBuilder) -> Result<Self> {
         let conv = Conv1x1::new(c_in, c_out, false, vb.pp("conv"))?;
-        let bn = BatchNormRelu::new(c_out, default_bn(), vb.pp("bn"))?;
+        let bn = BatchNorm2d::new(c_out, default_bn(), vb.pp("bn"))?;
         Ok(Self { conv, bn })
     }
 
@@ -114,8 +109,8 @@ impl ConvModule1d {
 /// mmcv `ConvModule(Conv2d k×k pad k/2, BN2d, ReLU)` without conv bias: `{vb}.conv`, `{vb}.bn`.
 #[derive(Debug, Clone)]
 pub(crate) struct ConvModule2d {
-    conv: Conv2dGemm,
-    bn: BatchNormRelu,
+    conv: Conv2d,
+    bn: BatchNorm2d,
 }
 
 impl ConvModule2d {
@@ -124,13 +119,13 @@ impl ConvModule2d {
             padding: k / 2,
             ..Default::default()
         };
-        let conv = Conv2dGemm::new_no_bias(c_in, c_out, k, cfg, vb.pp("conv"))?;
-        let bn = BatchNormRelu::new(c_out, default_bn(), vb.pp("bn"))?;
+        let conv = Conv2d::new_no_bias(c_in, c_out, k, cfg, vb.pp("conv"))?;
+        let bn = BatchNorm2d::new(c_out, default_bn(), vb.pp("bn"))?;
         Ok(Self { conv, bn })
     }
 
     pub(crate) fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.bn.forward_t(&self.conv.forward(x)?, train)
+        self.bn.forward_relu_t(&self.conv.forward(x)?, train)
     }
 }
 
@@ -142,12 +137,12 @@ pub(crate) fn conv2d_bias_init(
     k: usize,
     bias_init: Option<f64>,
     vb: VarBuilder,
-) -> Result<Conv2dGemm> {
+) -> Result<Conv2d> {
     let cfg = Conv2dConfig {
         padding: k / 2,
         ..Default::default()
     };
-    Conv2dGemm::new_with_bias(c_in, c_out, k, cfg, bias_init, vb)
+    Conv2d::new_with_bias_init(c_in, c_out, k, cfg, bias_init, vb)
 }
 
 /// LayerNorm over the last dim from primitive ops (so both input and affine get gradients).

@@ -71,7 +71,7 @@ impl CenterPointConfig {
 #[derive(Debug, Clone)]
 struct Branch {
     hidden: ConvModule2d,
-    out: crate::lidar::Conv2dGemm,
+    out: crate::nn::Conv2d,
 }
 
 impl Branch {

@@ -6,14 +6,14 @@ use candle_nn::{Module, VarBuilder};
 
 use super::blocks::{Conv1x1, LayerNorm, MultiHeadAttention, SeededDropout, bn_relu_tokens, default_bn};
 use crate::Result;
-use crate::lidar::BatchNormRelu;
+use crate::nn::BatchNorm2d;
 
 /// `PositionEmbeddingLearned(2, d)`: `Conv1d(2→d) → BN1d → ReLU → Conv1d(d→d)`
 /// (`position_embedding_head.{0,1,3}`).
 #[derive(Debug, Clone)]
 pub(crate) struct PositionEmbedding {
     conv0: Conv1x1,
-    bn: BatchNormRelu,
+    bn: BatchNorm2d,
     conv3: Conv1x1,
 }
 
@@ -22,7 +22,7 @@ impl PositionEmbedding {
         let vb = vb.pp("position_embedding_head");
         Ok(Self {
             conv0: Conv1x1::new(2, dim, true, vb.pp(0))?,
-            bn: BatchNormRelu::new(dim, default_bn(), vb.pp(1))?,
+            bn: BatchNorm2d::new(dim, default_bn(), vb.pp(1))?,
             conv3: Conv1x1::new(dim, dim, true, vb.pp(3))?,
         })
     }

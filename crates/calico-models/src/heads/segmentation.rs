@@ -120,7 +120,7 @@ pub struct BevSegmentationHead {
     resample: GridResample,
     block1: ConvBnRelu,
     block2: ConvBnRelu,
-    classifier: crate::lidar::Conv2dGemm,
+    classifier: crate::nn::Conv2d,
 }
 
 impl BevSegmentationHead {
@@ -142,7 +142,7 @@ impl BevSegmentationHead {
             resample: GridResample::new(&input_grid, &cfg.output_grid, vb.device())?,
             block1: ConvBnRelu::new(c, c, 3, pad, vb.pp(0), vb.pp(1))?,
             block2: ConvBnRelu::new(c, c, 3, pad, vb.pp(3), vb.pp(4))?,
-            classifier: crate::lidar::Conv2dGemm::new_with_bias(
+            classifier: crate::nn::Conv2d::new_with_bias_init(
                 c,
                 cfg.num_classes,
                 1,

@@ -194,9 +194,9 @@ pub struct TransFusionLosses {
 pub struct TransFusionHead {
     cfg: TransFusionConfig,
     coder: BoxCoder,
-    shared_conv: crate::lidar::Conv2dGemm,
+    shared_conv: crate::nn::Conv2d,
     heatmap_hidden: ConvModule2d,
-    heatmap_out: crate::lidar::Conv2dGemm,
+    heatmap_out: crate::nn::Conv2d,
     class_encoding: Conv1x1,
     decoder: TransformerDecoderLayer,
     branches: Vec<PredBranch>, // center, height, dim, rot, vel, heatmap

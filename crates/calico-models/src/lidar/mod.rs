@@ -16,15 +16,11 @@
 //!   LiDAR-only PointPillars config keeps as `decoder.backbone.*` / `decoder.neck.*`; a BEVFusion
 //!   checkpoint loads after renaming the prefix `decoder.` → `encoders.lidar.neck.`.
 
-mod conv_gemm;
-mod fused_bn;
 mod pillar_net;
 mod pillarize;
 mod second;
 mod segment_max;
 
-pub use conv_gemm::Conv2dGemm;
-pub use fused_bn::BatchNormRelu;
 pub use pillar_net::{PillarFeatureNet, PillarFeatureNetConfig, scatter_to_bev};
 pub use pillarize::{DECORATED_DIMS, POINT_DIMS, PillarBatch, PillarConfig, Pillars, pillarize};
 pub(crate) use second::ConvBnRelu;

@@ -2,13 +2,12 @@
 //! `backbones/pillar_encoder.py`: `PillarFeatureNet`, `PFNLayer`, `PointPillarsScatter`).
 
 use candle_core::{D, Module, Tensor};
-use candle_nn::{BatchNormConfig, Linear, VarBuilder};
-
-use super::fused_bn::BatchNormRelu;
+use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use super::pillarize::{DECORATED_DIMS, PillarBatch};
 use super::segment_max::segment_max;
+use crate::nn::{BatchNorm2d, BatchNormConfig};
 use crate::{Error, Result};
 
 /// PillarFeatureNet configuration.
@@ -47,7 +46,7 @@ impl PillarFeatureNetConfig {
 #[derive(Debug, Clone)]
 struct PfnLayer {
     linear: Linear,
-    norm: BatchNormRelu,
+    norm: BatchNorm2d,
     last: bool,
 }
 
@@ -55,13 +54,7 @@ impl PfnLayer {
     fn new(c_in: usize, c_out: usize, last: bool, vb: VarBuilder) -> Result<Self> {
         let units = if last { c_out } else { c_out / 2 };
         let linear = candle_nn::linear_no_bias(c_in, units, vb.pp("linear"))?;
-        let bn_cfg = BatchNormConfig {
-            eps: 1e-3,
-            remove_mean: true,
-            affine: true,
-            momentum: 0.01,
-        };
-        let norm = BatchNormRelu::new(units, bn_cfg, vb.pp("norm"))?;
+        let norm = BatchNorm2d::new(units, BatchNormConfig::bev(), vb.pp("norm"))?;
         Ok(Self { linear, norm, last })
     }
 
@@ -69,7 +62,7 @@ impl PfnLayer {
     /// - `x`: `(n_points, c_in)`; output `(p, units)` if last, else `(n_points, c_out)`
     fn forward_t(&self, x: &Tensor, pillars: &PillarBatch, train: bool) -> Result<Tensor> {
         let h = self.linear.forward(x)?; // (n, units)
-        let h = self.norm.forward_t(&h, train)?; // BN + ReLU, (n, units)
+        let h = self.norm.forward_relu_t(&h, train)?; // BN + ReLU, (n, units)
         let h_max = segment_max(&h, &pillars.offsets)?; // (p, units)
         if self.last {
             Ok(h_max)

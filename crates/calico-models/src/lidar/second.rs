@@ -5,29 +5,23 @@
 //! choice 10) and as the post-fusion BEV decoder (spec §2.4).
 
 use candle_core::Tensor;
-use candle_nn::{BatchNormConfig, Conv2dConfig, VarBuilder};
-
-use super::conv_gemm::Conv2dGemm;
-use super::fused_bn::BatchNormRelu;
+use candle_nn::{Conv2dConfig, VarBuilder};
 use serde::{Deserialize, Serialize};
+
+use crate::nn::{BatchNorm2d, BatchNormConfig, Conv2d};
 
 use crate::{Error, Result};
 
 /// BatchNorm settings of BEVFusion's 2-D BEV blocks (eps 1e-3, momentum 0.01).
 pub(crate) fn bn_config() -> BatchNormConfig {
-    BatchNormConfig {
-        eps: 1e-3,
-        remove_mean: true,
-        affine: true,
-        momentum: 0.01,
-    }
+    BatchNormConfig::bev()
 }
 
 /// `Conv2d(no bias) → BN → ReLU`, stored as an mmcv `Sequential` (`{i}.weight`, `{i+1}.*`).
 #[derive(Debug, Clone)]
 pub(crate) struct ConvBnRelu {
-    conv: Conv2dGemm,
-    bn: BatchNormRelu,
+    conv: Conv2d,
+    bn: BatchNorm2d,
 }
 
 impl ConvBnRelu {
@@ -40,15 +34,15 @@ impl ConvBnRelu {
         vb_conv: VarBuilder,
         vb_bn: VarBuilder,
     ) -> Result<Self> {
-        let conv = Conv2dGemm::new_no_bias(c_in, c_out, kernel, cfg, vb_conv)?;
-        let bn = BatchNormRelu::new(c_out, bn_config(), vb_bn)?;
+        let conv = Conv2d::new_no_bias(c_in, c_out, kernel, cfg, vb_conv)?;
+        let bn = BatchNorm2d::new(c_out, bn_config(), vb_bn)?;
         Ok(Self { conv, bn })
     }
 
     /// # Shapes
     /// - `x`: `(b, c_in, h, w)`; output `(b, c_out, h / stride, w / stride)`
     pub(crate) fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.bn.forward_t(&self.conv.forward(x)?, train)
+        self.bn.forward_relu_t(&self.conv.forward(x)?, train)
     }
 }
 
@@ -214,7 +208,7 @@ enum Resample {
     /// Transposed conv with kernel = stride = `s` (weight `(c_in, c_out, s, s)`).
     Up { weight: Tensor, s: usize },
     /// Strided conv with kernel = stride.
-    Down(Conv2dGemm),
+    Down(Conv2d),
 }
 
 /// SECONDFPN: per stage a (transposed) conv + BN + ReLU to a common resolution, then concat.
@@ -222,7 +216,7 @@ enum Resample {
 /// Parameter paths mirror mmdet3d: `deblocks.{i}.0.weight`, `deblocks.{i}.1.*`.
 #[derive(Debug, Clone)]
 pub struct SecondFpn {
-    branches: Vec<(Resample, BatchNormRelu)>,
+    branches: Vec<(Resample, BatchNorm2d)>,
 }
 
 impl SecondFpn {
@@ -253,13 +247,13 @@ impl SecondFpn {
                     stride: k,
                     ..Default::default()
                 };
-                Resample::Down(Conv2dGemm::new_no_bias(c_in, c_out, k, conv_cfg, vbi.pp(0))?)
+                Resample::Down(Conv2d::new_no_bias(c_in, c_out, k, conv_cfg, vbi.pp(0))?)
             } else {
                 return Err(Error::InvalidArgument(format!(
                     "second_fpn: upsample stride {s} must be > 0"
                 )));
             };
-            let bn = BatchNormRelu::new(c_out, bn_config(), vbi.pp(1))?;
+            let bn = BatchNorm2d::new(c_out, bn_config(), vbi.pp(1))?;
             branches.push((resample, bn));
         }
         Ok(Self { branches })
@@ -284,7 +278,7 @@ impl SecondFpn {
                 Resample::Up { weight, s } => conv_transpose_k_eq_s(x, weight, *s)?,
                 Resample::Down(conv) => conv.forward(x)?,
             };
-            outs.push(bn.forward_t(&y, train)?); // (b, c_out_i, h, w)
+            outs.push(bn.forward_relu_t(&y, train)?); // (b, c_out_i, h, w)
         }
         Ok(Tensor::cat(&outs, 1)?)
     }

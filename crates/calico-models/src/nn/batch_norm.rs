@@ -1,7 +1,7 @@
 //! 2-D batch normalisation with train/eval modes (PyTorch `nn.BatchNorm2d`).
 //!
-//! On the CPU (f32) training runs as one fused custom op (`batch_norm_op.rs`), optionally with the
-//! following ReLU; evaluation and other devices use candle-nn's `BatchNorm`.
+//! On the CPU (f32) training and evaluation run as one fused custom op (`batch_norm_op.rs`),
+//! optionally with the following ReLU; other devices and dtypes use candle-nn's `BatchNorm`.
 //!
 //! candle-nn's `BatchNorm::forward_t(x, true)` normalises with the biased batch variance, lets the
 //! gradient flow through the batch mean and variance, and updates the running mean and the
@@ -28,6 +28,16 @@ pub struct BatchNormConfig {
     pub eps: f64,
     /// Weight of the batch statistic in the running average (PyTorch convention).
     pub momentum: f64,
+}
+
+impl BatchNormConfig {
+    /// BEVFusion's BEV blocks and PillarFeatureNet (mmdet3d `BN`, eps 1e-3, momentum 0.01).
+    pub fn bev() -> Self {
+        Self {
+            eps: 1e-3,
+            momentum: 0.01,
+        }
+    }
 }
 
 impl Default for BatchNormConfig {
@@ -96,24 +106,38 @@ impl BatchNorm2d {
     }
 
     fn forward_impl(&self, x: &Tensor, train: bool, relu: bool) -> Result<Tensor> {
-        let fused = train && x.device().is_cpu() && x.dtype() == DType::F32 && x.rank() >= 2;
+        let fused = x.device().is_cpu() && x.dtype() == DType::F32 && x.rank() >= 2;
         if !fused {
             let y = self.inner.forward_t(x, train)?;
             return Ok(if relu { y.relu()? } else { y });
         }
+        let running = if train {
+            None
+        } else {
+            let f64s = |t: &Tensor| -> Result<Vec<f64>> {
+                Ok(t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?)
+            };
+            Some((
+                f64s(self.running_mean.as_tensor())?,
+                f64s(self.running_var.as_tensor())?,
+            ))
+        };
         let stats = Arc::new(Mutex::new(None));
         let op = BatchNormOp {
             eps: self.cfg.eps,
             relu,
+            running,
             stats: stats.clone(),
         };
         let y = x.contiguous()?.apply_op3(&self.weight, &self.bias, op)?;
-        let st = stats
-            .lock()
-            .map_err(|_| Error::InvalidArgument("batch norm stats poisoned".into()))?
-            .clone()
-            .ok_or_else(|| Error::InvalidArgument("batch norm: forward produced no statistics".into()))?;
-        self.update_running(&st)?;
+        if train {
+            let st = stats
+                .lock()
+                .map_err(|_| Error::InvalidArgument("batch norm stats poisoned".into()))?
+                .clone()
+                .ok_or_else(|| Error::InvalidArgument("batch norm: forward produced no statistics".into()))?;
+            self.update_running(&st)?;
+        }
         Ok(y)
     }
 

@@ -1,9 +1,14 @@
-//! Training-mode batch norm (optionally fused with ReLU) as one CPU custom op with its own backward.
+//! Batch norm (optionally fused with the following ReLU) as one CPU custom op with its own backward.
 //!
 //! candle-nn's training `BatchNorm` is about ten element-wise passes plus two transposes, and about
-//! twice that in backward. This op makes two passes forward (per-channel statistics in f64, then
-//! normalise) and two backward (per-channel sums of `g` and `g * x_hat`, then
-//! `dx = w * invstd * (g - mean(g) - x_hat * mean(g * x_hat))`), parallel over channels and planes.
+//! twice that in backward. This op reads the input once for the statistics (f64 sums shifted by
+//! each channel's first value, so no cancellation) and once to normalise; the backward is one op
+//! that reads `x`, `y` and `g` once for the per-channel sums of `g` and `g·x̂` and once more for
+//! `dx = γ·invstd·(g − mean(g) − x̂·mean(g·x̂))` (with `g` masked by `y > 0` after a ReLU), and
+//! returns `dx`, `dγ`, `dβ` in one buffer. Work is split into fixed pieces (one `(b, c)` plane, or a
+//! block of rows for channel-last `(n, c)` input) whose partial sums are reduced in a fixed order,
+//! so the result does not depend on the thread count. Eval mode (running statistics) is the same
+//! op without the batch-statistics terms.
 
 use std::sync::{Arc, Mutex};
 
@@ -19,15 +24,23 @@ pub(crate) struct Stats {
     pub(crate) invstd: Vec<f64>,
     /// Elements per channel.
     pub(crate) count: usize,
+    gamma: Vec<f32>,
 }
 
-/// `(x: (b, c, s), weight: (c,), bias: (c,)) -> (b, c, s)`.
+/// `(x: (b, c, s..), weight: (c,), bias: (c,)) -> (b, c, s..)`.
 #[derive(Debug, Clone)]
 pub(crate) struct BatchNormOp {
     pub(crate) eps: f64,
     pub(crate) relu: bool,
+    /// `Some((mean, var))`: normalise with these (eval mode) instead of the batch statistics.
+    pub(crate) running: Option<(Vec<f64>, Vec<f64>)>,
     pub(crate) stats: Arc<Mutex<Option<Stats>>>,
 }
+
+/// Planes at least this long are one work item each; shorter ones are grouped into row blocks.
+const PLANE_MIN: usize = 2048;
+/// Elements per row block.
+const BLOCK_ELEMS: usize = 1 << 15;
 
 fn slice<'a>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [f32]> {
     match (s, l.contiguous_offsets()) {
@@ -36,24 +49,142 @@ fn slice<'a>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [f32]> {
     }
 }
 
-fn dims(l: &Layout) -> candle_core::Result<(usize, usize, usize)> {
-    let d = l.shape().dims();
+/// `(b, c, s)` of a `(b, c, ..)` shape.
+fn bcs(shape: &Shape) -> candle_core::Result<(usize, usize, usize)> {
+    let d = shape.dims();
     if d.len() < 2 {
         candle_core::bail!("batch norm op: input rank {} < 2", d.len());
     }
     Ok((d[0], d[1], d[2..].iter().product()))
 }
 
-/// Per-channel sums of `f(plane, channel)` over the `b` planes of each channel of `(b, c, s)` data.
-fn channel_sums(b: usize, c: usize, f: impl Fn(usize, usize) -> (f64, f64) + Sync) -> Vec<(f64, f64)> {
-    (0..c)
-        .into_par_iter()
-        .map(|ch| {
-            (0..b)
-                .map(|bi| f(bi * c + ch, ch))
-                .fold((0.0, 0.0), |a, x| (a.0 + x.0, a.1 + x.1))
-        })
-        .collect()
+fn rows_per_block(c: usize, s: usize) -> usize {
+    (BLOCK_ELEMS / (c * s).max(1)).max(1)
+}
+
+/// Per-channel sums of `run(channel, lo, hi)` over every contiguous run `lo..hi` of one channel.
+fn channel_sums(
+    b: usize,
+    c: usize,
+    s: usize,
+    run: impl Fn(usize, usize, usize) -> [f64; 2] + Sync,
+) -> Vec<[f64; 2]> {
+    let mut out = vec![[0.0; 2]; c];
+    let mut add = |ch: usize, v: [f64; 2]| {
+        out[ch][0] += v[0];
+        out[ch][1] += v[1];
+    };
+    if s >= PLANE_MIN {
+        let parts: Vec<[f64; 2]> = (0..b * c)
+            .into_par_iter()
+            .map(|p| run(p % c, p * s, (p + 1) * s))
+            .collect();
+        parts.into_iter().enumerate().for_each(|(p, v)| add(p % c, v));
+    } else {
+        let rpb = rows_per_block(c, s);
+        let parts: Vec<Vec<[f64; 2]>> = (0..b.div_ceil(rpb))
+            .into_par_iter()
+            .map(|k| {
+                let mut acc = vec![[0.0; 2]; c];
+                for bi in k * rpb..((k + 1) * rpb).min(b) {
+                    for (ch, a) in acc.iter_mut().enumerate() {
+                        let lo = (bi * c + ch) * s;
+                        let v = run(ch, lo, lo + s);
+                        a[0] += v[0];
+                        a[1] += v[1];
+                    }
+                }
+                acc
+            })
+            .collect();
+        for part in parts {
+            part.into_iter().enumerate().for_each(|(ch, v)| add(ch, v));
+        }
+    }
+    out
+}
+
+/// Calls `f(channel, lo, out_run)` on every contiguous run of one channel of `out`, in parallel.
+fn for_each_run(out: &mut [f32], c: usize, s: usize, f: impl Fn(usize, usize, &mut [f32]) + Sync) {
+    if s >= PLANE_MIN {
+        out.par_chunks_mut(s)
+            .enumerate()
+            .for_each(|(p, run)| f(p % c, p * s, run));
+    } else {
+        let block = rows_per_block(c, s) * c * s;
+        out.par_chunks_mut(block).enumerate().for_each(|(k, rows)| {
+            for (r, run) in rows.chunks_mut(s).enumerate() {
+                f(r % c, k * block + r * s, run);
+            }
+        });
+    }
+}
+
+/// Lanes of the f64 accumulators (one AVX-512 register), so the sums vectorise.
+const LANES: usize = 8;
+
+/// `[Σ (x − k), Σ (x − k)²]` over a slice, in f64 lanes.
+#[inline]
+fn shifted_sums(x: &[f32], k: f64) -> [f64; 2] {
+    let (mut s, mut q) = ([0f64; LANES], [0f64; LANES]);
+    let chunks = x.chunks_exact(LANES);
+    let tail = chunks.remainder();
+    for ch in chunks {
+        for l in 0..LANES {
+            let d = ch[l] as f64 - k;
+            s[l] += d;
+            q[l] += d * d;
+        }
+    }
+    let mut out = [s.iter().sum::<f64>(), q.iter().sum::<f64>()];
+    for &v in tail {
+        let d = v as f64 - k;
+        out[0] += d;
+        out[1] += d * d;
+    }
+    out
+}
+
+/// `[Σ g', Σ g'·(x − mean)]` over slices, with `g' = g` masked by `y > 0` when `relu`.
+#[inline]
+fn grad_sums(g: &[f32], x: &[f32], y: &[f32], mean: f32, relu: bool) -> [f64; 2] {
+    let (mut s, mut q) = ([0f64; LANES], [0f64; LANES]);
+    let n = g.len().min(x.len()).min(y.len());
+    let (g, x, y) = (&g[..n], &x[..n], &y[..n]);
+    let full = n / LANES * LANES;
+    let masked = |gi: f32, yi: f32| if relu && yi <= 0.0 { 0.0 } else { gi };
+    for ((gc, xc), yc) in g[..full]
+        .chunks_exact(LANES)
+        .zip(x[..full].chunks_exact(LANES))
+        .zip(y[..full].chunks_exact(LANES))
+    {
+        for l in 0..LANES {
+            let gi = masked(gc[l], yc[l]);
+            s[l] += gi as f64;
+            q[l] += (gi * (xc[l] - mean)) as f64;
+        }
+    }
+    let mut out = [s.iter().sum::<f64>(), q.iter().sum::<f64>()];
+    for i in full..n {
+        let gi = masked(g[i], y[i]);
+        out[0] += gi as f64;
+        out[1] += (gi * (x[i] - mean)) as f64;
+    }
+    out
+}
+
+impl BatchNormOp {
+    /// Mean and biased variance per channel (f64, shifted by each channel's first value).
+    fn batch_stats(x: &[f32], b: usize, c: usize, s: usize) -> (Vec<f64>, Vec<f64>) {
+        let n = (b * s) as f64;
+        let sums = channel_sums(b, c, s, |ch, lo, hi| shifted_sums(&x[lo..hi], x[ch * s] as f64));
+        let mean = (0..c).map(|ch| x[ch * s] as f64 + sums[ch][0] / n).collect();
+        let var = sums
+            .iter()
+            .map(|v| ((v[1] - v[0] * v[0] / n) / n).max(0.0))
+            .collect();
+        (mean, var)
+    }
 }
 
 impl CustomOp3 for BatchNormOp {
@@ -71,8 +202,9 @@ impl CustomOp3 for BatchNormOp {
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (x, w, bias) = (slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?);
-        let (b, c, s) = dims(l1)?;
-        if w.len() != c || bias.len() != c || b * s < 2 {
+        let (b, c, s) = bcs(l1.shape())?;
+        let train = self.running.is_none();
+        if w.len() != c || bias.len() != c || (train && b * s < 2) {
             candle_core::bail!(
                 "batch norm op: {c} channels, weight {} bias {}, {} values per channel",
                 w.len(),
@@ -80,35 +212,26 @@ impl CustomOp3 for BatchNormOp {
                 b * s
             );
         }
-        let n = (b * s) as f64;
-        let sums = channel_sums(b, c, |p, _| {
-            (x[p * s..(p + 1) * s].iter().map(|&v| v as f64).sum(), 0.0)
-        });
-        let mean: Vec<f64> = sums.iter().map(|v| v.0 / n).collect();
-        let sq = channel_sums(b, c, |p, ch| {
-            (
-                x[p * s..(p + 1) * s]
-                    .iter()
-                    .map(|&v| (v as f64 - mean[ch]).powi(2))
-                    .sum(),
-                0.0,
-            )
-        });
-        let var: Vec<f64> = sq.iter().map(|v| v.0 / n).collect();
+        let (mean, var) = match &self.running {
+            Some((m, v)) if m.len() == c && v.len() == c => (m.clone(), v.clone()),
+            Some(_) => candle_core::bail!("batch norm op: running statistics are not of {c} channels"),
+            None => Self::batch_stats(x, b, c, s),
+        };
         let invstd: Vec<f64> = var.iter().map(|v| 1.0 / (v + self.eps).sqrt()).collect();
+        let scale: Vec<f32> = (0..c).map(|ch| (w[ch] as f64 * invstd[ch]) as f32).collect();
+        let shift: Vec<f32> = (0..c)
+            .map(|ch| (bias[ch] as f64 - mean[ch] * w[ch] as f64 * invstd[ch]) as f32)
+            .collect();
         let mut y = vec![0f32; x.len()];
-        y.par_chunks_mut(s)
-            .zip(x.par_chunks(s))
-            .enumerate()
-            .for_each(|(p, (yp, xp))| {
-                let ch = p % c;
-                let scale = (w[ch] as f64 * invstd[ch]) as f32;
-                let shift = (bias[ch] as f64 - mean[ch] * w[ch] as f64 * invstd[ch]) as f32;
-                for (yo, &xi) in yp.iter_mut().zip(xp) {
-                    let v = xi * scale + shift;
-                    *yo = if self.relu { v.max(0.0) } else { v };
-                }
-            });
+        let relu = self.relu;
+        for_each_run(&mut y, c, s, |ch, lo, out| {
+            let (k, t) = (scale[ch], shift[ch]);
+            let len = out.len();
+            for (o, &v) in out.iter_mut().zip(&x[lo..lo + len]) {
+                let z = v * k + t;
+                *o = if relu { z.max(0.0) } else { z };
+            }
+        });
         let mut st = self
             .stats
             .lock()
@@ -118,6 +241,7 @@ impl CustomOp3 for BatchNormOp {
             var,
             invstd,
             count: b * s,
+            gamma: w.to_vec(),
         });
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
@@ -136,46 +260,89 @@ impl CustomOp3 for BatchNormOp {
             .map_err(|_| candle_core::Error::Msg("batch norm stats poisoned".into()))?
             .clone()
             .ok_or_else(|| candle_core::Error::Msg("batch norm backward before forward".into()))?;
-        let (bsz, c) = (x.dim(0)?, x.dim(1)?);
-        let s = x.elem_count() / (bsz * c);
-        let xv = x.flatten_all()?.to_vec1::<f32>()?;
-        let mut gv = grad.flatten_all()?.to_vec1::<f32>()?;
-        if self.relu {
-            let yv = res.flatten_all()?.to_vec1::<f32>()?;
-            gv.par_iter_mut().zip(yv.par_iter()).for_each(|(g, &y)| {
-                if y <= 0.0 {
-                    *g = 0.0;
-                }
-            });
-        }
-        let wv = w.to_vec1::<f32>()?;
-        let (mean, invstd) = (&stats.mean, &stats.invstd);
-        let sums = channel_sums(bsz, c, |p, ch| {
-            let (xs, gs) = (&xv[p * s..(p + 1) * s], &gv[p * s..(p + 1) * s]);
-            let mut sg = 0f64;
-            let mut sgx = 0f64;
-            for (&xi, &gi) in xs.iter().zip(gs) {
-                sg += gi as f64;
-                sgx += gi as f64 * (xi as f64 - mean[ch]) * invstd[ch];
-            }
-            (sg, sgx)
-        });
-        let n = stats.count as f64;
-        let mut dx = vec![0f32; xv.len()];
-        dx.par_chunks_mut(s).enumerate().for_each(|(p, dp)| {
-            let ch = p % c;
-            let (sg, sgx) = sums[ch];
-            let k = wv[ch] as f64 * invstd[ch];
-            let (xs, gs) = (&xv[p * s..(p + 1) * s], &gv[p * s..(p + 1) * s]);
-            for ((d, &xi), &gi) in dp.iter_mut().zip(xs).zip(gs) {
-                let xhat = (xi as f64 - mean[ch]) * invstd[ch];
-                *d = (k * (gi as f64 - sg / n - xhat * sgx / n)) as f32;
-            }
-        });
-        let dev = x.device();
-        let dx = Tensor::from_vec(dx, x.shape(), dev)?;
-        let dw = Tensor::from_vec(sums.iter().map(|v| v.1 as f32).collect::<Vec<_>>(), c, dev)?;
-        let db = Tensor::from_vec(sums.iter().map(|v| v.0 as f32).collect::<Vec<_>>(), c, dev)?;
+        let op = BatchNormGrad {
+            stats,
+            relu: self.relu,
+            train: self.running.is_none(),
+        };
+        let n = x.elem_count();
+        let c = w.elem_count();
+        let g = grad
+            .contiguous()?
+            .apply_op3_no_bwd(&x.contiguous()?, &res.contiguous()?, &op)?;
+        let dx = g.narrow(0, 0, n)?.reshape(x.shape())?;
+        let dw = g.narrow(0, n, c)?;
+        let db = g.narrow(0, n + c, c)?;
         Ok((Some(dx), Some(dw), Some(db)))
+    }
+}
+
+/// `(g, x, y)` -> flat `[dx, dγ, dβ]`.
+struct BatchNormGrad {
+    stats: Stats,
+    relu: bool,
+    train: bool,
+}
+
+impl CustomOp3 for BatchNormGrad {
+    fn name(&self) -> &'static str {
+        "calico-batch-norm-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (g, x, y) = (slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?);
+        let (b, c, s) = bcs(l2.shape())?;
+        let st = &self.stats;
+        if g.len() != x.len() || y.len() != x.len() || st.mean.len() != c || st.gamma.len() != c {
+            candle_core::bail!(
+                "batch norm backward: shapes {:?} {:?} {:?}",
+                l1.shape(),
+                l2.shape(),
+                l3.shape()
+            );
+        }
+        let relu = self.relu;
+        let mean32: Vec<f32> = st.mean.iter().map(|&m| m as f32).collect();
+        let sums = channel_sums(b, c, s, |ch, lo, hi| {
+            let v = grad_sums(&g[lo..hi], &x[lo..hi], &y[lo..hi], mean32[ch], relu);
+            [v[0], v[1] * st.invstd[ch]]
+        });
+        let n = st.count as f64;
+        let coef: Vec<[f32; 4]> = (0..c)
+            .map(|ch| {
+                let k = st.gamma[ch] as f64 * st.invstd[ch];
+                let (mg, mgx) = if self.train {
+                    (sums[ch][0] / n, sums[ch][1] / n)
+                } else {
+                    (0.0, 0.0)
+                };
+                // dx = k·(g' − mg − (x − mean)·invstd·mgx)
+                [k as f32, mg as f32, (st.invstd[ch] * mgx) as f32, mean32[ch]]
+            })
+            .collect();
+        let mut out = vec![0f32; x.len() + 2 * c];
+        let (dx, rest) = out.split_at_mut(x.len());
+        for_each_run(dx, c, s, |ch, lo, run| {
+            let [k, mg, a, m] = coef[ch];
+            let len = run.len();
+            let (gs, xs, ys) = (&g[lo..lo + len], &x[lo..lo + len], &y[lo..lo + len]);
+            for (((d, &gi), &xi), &yi) in run.iter_mut().zip(gs).zip(xs).zip(ys) {
+                let gi = if relu && yi <= 0.0 { 0.0 } else { gi };
+                *d = k * (gi - mg - (xi - m) * a);
+            }
+        });
+        for ch in 0..c {
+            rest[ch] = sums[ch][1] as f32;
+            rest[c + ch] = sums[ch][0] as f32;
+        }
+        Ok((CpuStorage::F32(out), Shape::from(x.len() + 2 * c)))
     }
 }

@@ -5,15 +5,14 @@
 //! remainders (e.g. stride 2 on a 4x11 map) fails in backward with a shape mismatch. [`Conv2d`]
 //! zero-pads the input on the bottom or right until both remainders agree: the extra zeros fall
 //! where the implicit padding already was, so the output is unchanged and the backward succeeds.
-//! On the CPU, [`Conv2d::forward`] goes further: the conv is `im2col` + one large GEMM per image,
-//! with a `col2im` backward, instead of candle's tiled conv and direct-loop `conv_transpose2d`
-//! input gradient (see `conv_op.rs`).
+//! On the CPU, [`Conv2d::forward`] goes further: the conv is `im2col` + one large GEMM per image
+//! with the bias fused in, and its own GEMM + `col2im` backward, instead of candle's tiled conv and
+//! direct-loop `conv_transpose2d` input gradient (see `conv_op.rs`).
 
 use candle_core::{DType, Module, Tensor};
-
-use super::conv_op::conv2d_im2col;
 use candle_nn::{Conv2dConfig, VarBuilder};
 
+use super::conv_op::conv2d_gemm;
 use super::{BatchNorm2d, BatchNormConfig};
 use crate::Result;
 
@@ -25,7 +24,8 @@ pub struct Conv2d {
 }
 
 impl Conv2d {
-    /// A `kernel x kernel` conv with bias (`weight`, `bias` under `vb`).
+    /// A `kernel x kernel` conv with bias (`weight`, `bias` under `vb`), initialised as
+    /// `candle_nn::conv2d` (bias uniform in `±1/sqrt(c_in)`).
     pub fn new(c_in: usize, c_out: usize, kernel: usize, cfg: Conv2dConfig, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
             inner: candle_nn::conv2d(c_in, c_out, kernel, cfg, vb)?,
@@ -47,6 +47,38 @@ impl Conv2d {
         })
     }
 
+    /// A conv with bias whose bias starts at `bias_init` (e.g. the heatmap prior −2.19) or, for
+    /// `None`, uniform in `±1/sqrt(c_in·k·k)` (PyTorch's default fan-in bound).
+    pub fn new_with_bias_init(
+        c_in: usize,
+        c_out: usize,
+        kernel: usize,
+        cfg: Conv2dConfig,
+        bias_init: Option<f64>,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let weight = vb.get_with_hints(
+            (c_out, c_in / cfg.groups.max(1), kernel, kernel),
+            "weight",
+            candle_nn::init::DEFAULT_KAIMING_NORMAL,
+        )?;
+        let init = match bias_init {
+            Some(v) => candle_nn::Init::Const(v),
+            None => {
+                let bound = 1.0 / ((c_in * kernel * kernel) as f64).sqrt();
+                candle_nn::Init::Uniform {
+                    lo: -bound,
+                    up: bound,
+                }
+            }
+        };
+        let bias = vb.get_with_hints(c_out, "bias", init)?;
+        Ok(Self {
+            inner: candle_nn::Conv2d::new(weight, Some(bias), cfg),
+            kernel: [kernel; 2],
+        })
+    }
+
     /// The wrapped candle-nn conv.
     pub fn inner(&self) -> &candle_nn::Conv2d {
         &self.inner
@@ -59,14 +91,15 @@ impl Conv2d {
         let fast = x.device().is_cpu()
             && matches!(x.dtype(), DType::F32 | DType::F64)
             && cfg.dilation == 1
-            && cfg.groups == 1
-            && cfg.padding < self.kernel[0];
+            && cfg.groups == 1;
         if fast {
-            let y = conv2d_im2col(x, self.inner.weight(), cfg.stride, cfg.padding)?;
-            return Ok(match self.inner.bias() {
-                Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?)?,
-                None => y,
-            });
+            return Ok(conv2d_gemm(
+                x,
+                self.inner.weight(),
+                self.inner.bias(),
+                cfg.stride,
+                cfg.padding,
+            )?);
         }
         self.forward_candle(x)
     }

@@ -11,12 +11,14 @@
 //!   matmuls with constant interpolation matrices (so it is multi-threaded through gemm).
 //! * [`max_pool2d`]: padded max pooling (the ResNet stem's 3x3/2, pad 1) as a custom op whose
 //!   backward routes the gradient to the first maximum, as PyTorch does.
-//! * [`BatchNorm2d`]: PyTorch `BatchNorm2d` semantics; training on the CPU is one fused custom op
-//!   (optionally with the ReLU) with its own backward, elsewhere candle-nn's batch norm.
+//! * [`BatchNorm2d`]: PyTorch `BatchNorm2d` semantics; on the CPU (train and eval, NCHW planes or
+//!   channel-last `(n, c)` rows) one fused custom op, optionally with the ReLU, whose backward is one
+//!   more op; elsewhere candle-nn's batch norm. Used by every module of the crate.
 //! * [`DropPath`]: seeded stochastic depth.
-//! * [`Conv2d`]: candle-nn's parameters; on the CPU `im2col` + one GEMM per image with a `col2im`
-//!   backward (faster than candle's tiled conv and direct-loop `conv_transpose2d` gradient, and
-//!   free of candle's strided-conv backward bug on mixed-parity sizes).
+//! * [`Conv2d`]: candle-nn's parameters; on the CPU one custom op: tiled `im2col` + GEMM (the `gemm`
+//!   crate with its AVX-512 kernels, bias fused) and a backward of two GEMMs + `col2im` (faster than
+//!   candle's tiled conv and direct-loop `conv_transpose2d` gradient, and free of candle's
+//!   strided-conv backward bug on mixed-parity sizes). Used by every module of the crate.
 //! * [`ConvModule`]: mmcv's conv + BN + ReLU block, with mmcv's parameter names.
 //! * [`vars_without_gradient`]: the guard every module test uses.
 
@@ -25,6 +27,7 @@ mod batch_norm_op;
 mod conv;
 mod conv_op;
 mod drop_path;
+mod gemm;
 mod grad;
 mod layer_norm;
 mod pool;

@@ -1,0 +1,194 @@
+//! A bounds-checked wrapper of the `gemm` crate (the GEMM candle itself uses) for the CPU kernels.
+//!
+//! `gemm::gemm` takes raw pointers and element strides; [`matmul`] checks that every element the
+//! strides address lies inside the slices, then calls it. This is the only `unsafe` of the crate.
+
+use candle_core::WithDType;
+
+/// A read-only strided matrix view: element `(i, j)` is `data[i * rs + j * cs]`.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct MatRef<'a, T> {
+    pub(crate) data: &'a [T],
+    /// Row stride (elements).
+    pub(crate) rs: usize,
+    /// Column stride (elements).
+    pub(crate) cs: usize,
+}
+
+impl<'a, T> MatRef<'a, T> {
+    /// A row-major `(rows, cols)` matrix.
+    pub(crate) fn rows(data: &'a [T], cols: usize) -> Self {
+        Self {
+            data,
+            rs: cols,
+            cs: 1,
+        }
+    }
+
+    /// The transpose of a row-major matrix with `cols` columns.
+    pub(crate) fn transposed(data: &'a [T], cols: usize) -> Self {
+        Self {
+            data,
+            rs: 1,
+            cs: cols,
+        }
+    }
+
+    fn fits(&self, rows: usize, cols: usize) -> bool {
+        rows == 0 || cols == 0 || (rows - 1) * self.rs + (cols - 1) * self.cs < self.data.len()
+    }
+}
+
+/// Floats the kernels support (f32 and f64).
+pub(crate) trait Real: WithDType + Send + Sync + 'static {
+    /// Runs `f` on this thread's scratch buffer of at least `len` elements (contents unspecified).
+    ///
+    /// The buffer is kept between calls, so the hot loops (`im2col` columns, GEMM outputs that are
+    /// scattered afterwards) do not allocate and page-fault a fresh buffer per call; a nested call
+    /// gets a temporary buffer instead.
+    fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [Self]) -> R) -> R;
+}
+
+macro_rules! real {
+    ($t:ty, $cell:ident) => {
+        thread_local! {
+            static $cell: std::cell::RefCell<Vec<$t>> = const { std::cell::RefCell::new(Vec::new()) };
+        }
+        impl Real for $t {
+            fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [Self]) -> R) -> R {
+                $cell.with(|cell| match cell.try_borrow_mut() {
+                    Ok(mut buf) => {
+                        if buf.len() < len {
+                            buf.resize(len, 0.0);
+                        }
+                        f(&mut buf[..len])
+                    }
+                    Err(_) => f(&mut vec![0.0; len]),
+                })
+            }
+        }
+    };
+}
+real!(f32, SCRATCH_F32);
+real!(f64, SCRATCH_F64);
+
+/// Rayon parallelism for the GEMM when the pool has more than one thread and the product is
+/// large enough to split.
+fn parallelism(m: usize, n: usize, k: usize) -> gemm::Parallelism {
+    let threads = rayon::current_num_threads();
+    if threads > 1 && m * n * k >= 1 << 18 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    }
+}
+
+/// `c = a · b` (`accumulate == false`) or `c += a · b`, with `a: (m, k)`, `b: (k, n)` strided and
+/// `c` row-major `(m, n)` with row stride `c_rs` (`>= n`).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn matmul<T: Real>(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: MatRef<'_, T>,
+    b: MatRef<'_, T>,
+    c: &mut [T],
+    c_rs: usize,
+    accumulate: bool,
+) -> candle_core::Result<()> {
+    let c_fits = m == 0 || n == 0 || (c_rs >= n && (m - 1) * c_rs + n <= c.len());
+    if !(a.fits(m, k) && b.fits(k, n) && c_fits) {
+        candle_core::bail!(
+            "gemm: operands of {} / {} / {} elements do not hold ({m}x{k}) ({k}x{n}) ({m}x{n}, row stride {c_rs})",
+            a.data.len(),
+            b.data.len(),
+            c.len()
+        );
+    }
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    if k == 0 {
+        if !accumulate {
+            c.chunks_mut(c_rs)
+                .take(m)
+                .for_each(|row| row[..n].iter_mut().for_each(|v| *v = T::zero()));
+        }
+        return Ok(());
+    }
+    let one = T::from_f64(1.0);
+    // SAFETY: `fits` / `c_fits` checked above that every element `(i, j)` the strides address
+    // (i < rows, j < cols) lies inside `a.data`, `b.data` and `c` (destination element `(i, j)` at
+    // `i * c_rs + j`, column stride 1). The slices outlive the call; `c` is borrowed mutably, so it
+    // does not alias `a` or `b`.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            1,
+            c_rs as isize,
+            accumulate,
+            a.data.as_ptr(),
+            a.cs as isize,
+            a.rs as isize,
+            b.data.as_ptr(),
+            b.cs as isize,
+            b.rs as isize,
+            one,
+            one,
+            false,
+            false,
+            false,
+            parallelism(m, n, k),
+        );
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn matches_naive_product_with_transposes() -> candle_core::Result<()> {
+        let (m, n, k) = (3, 5, 4);
+        let a: Vec<f64> = (0..m * k).map(|i| i as f64 * 0.5 - 2.0).collect();
+        let bt: Vec<f64> = (0..n * k).map(|i| (i % 7) as f64 - 3.0).collect(); // (n, k)
+        let mut c = vec![1.0; m * n];
+        matmul(
+            m,
+            n,
+            k,
+            MatRef::rows(&a, k),
+            MatRef::transposed(&bt, k),
+            &mut c,
+            n,
+            true,
+        )?;
+        for i in 0..m {
+            for j in 0..n {
+                let want: f64 = 1.0 + (0..k).map(|l| a[i * k + l] * bt[j * k + l]).sum::<f64>();
+                assert!((c[i * n + j] - want).abs() < 1e-12);
+            }
+        }
+        let short = vec![0.0; 3];
+        assert!(
+            matmul(
+                m,
+                n,
+                k,
+                MatRef::rows(&short, k),
+                MatRef::rows(&bt, n),
+                &mut c,
+                n,
+                false
+            )
+            .is_err()
+        );
+        let (a_ref, b_ref) = (MatRef::rows(&a, k), MatRef::transposed(&bt, k));
+        assert!(matmul(m, n, k, a_ref, b_ref, &mut c, n + 1, false).is_err());
+        Ok(())
+    }
+}
