@@ -14,6 +14,10 @@
 //!   GT on either side of a band edge count as an FP in one band and a miss in the other; cones and barriers
 //!   (range 30 m) have no boxes beyond 30 m, so they score AP 0 there and pull the `>30` mAP down.
 //! - The wall time goes to stderr.
+//!
+//! `cargo xtask eval --run RUN` evaluates a fine-tune run folder instead (`cargo xtask finetune`): it predicts
+//! the run's evaluation split, writes `results_nusc.json` in the official format first (detection) and then
+//! `metrics.json`, and prints the same object (or, for map segmentation, IoU per class and mIoU).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -24,32 +28,54 @@ use anyhow::Context;
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Dataset root (the folder holding the version folder and `maps/`).
-    #[arg(long)]
-    pub root: PathBuf,
+    #[arg(long, required_unless_present = "run")]
+    pub root: Option<PathBuf>,
     /// Version folder name (`v1.0-mini`, `v1.0-trainval`, a custom name).
-    #[arg(long)]
-    pub version: String,
+    #[arg(long, required_unless_present = "run")]
+    pub version: Option<String>,
     /// Split: a devkit split name or a key of `<root>/<version>/splits.json`.
-    #[arg(long)]
-    pub split: String,
+    #[arg(long, required_unless_present = "run")]
+    pub split: Option<String>,
     /// Results file in the official submission format.
-    #[arg(long)]
-    pub results: PathBuf,
+    #[arg(long, required_unless_present = "run")]
+    pub results: Option<PathBuf>,
+    /// A fine-tune run folder instead: predicts its evaluation split, writes `results_nusc.json` (detection) and
+    /// `metrics.json` into it, and prints the metrics (detection or map segmentation).
+    #[arg(long, conflicts_with_all = ["root", "version", "split", "results"])]
+    pub run: Option<PathBuf>,
 }
 
 /// Runs `cargo xtask eval`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let t0 = Instant::now();
-    let report = calico_eval::evaluate_results_file(&args.root, &args.version, &args.split, &args.results)
-        .with_context(|| {
-            format!(
-                "evaluating {} on {} version {} split {}",
-                args.results.display(),
-                args.root.display(),
-                args.version,
-                args.split
-            )
-        })?;
+    if let Some(run) = &args.run {
+        let model = calico_finetune::FinetunedModel::load(run)
+            .with_context(|| format!("opening {}", run.display()))?;
+        let outcome = model
+            .evaluate_into(run)
+            .with_context(|| format!("evaluating {}", run.display()))?;
+        println!("{}", serde_json::to_string_pretty(&outcome)?);
+        eprintln!(
+            "predicted and evaluated {} in {:.3} s",
+            run.display(),
+            t0.elapsed().as_secs_f64()
+        );
+        return Ok(());
+    }
+    let (Some(root), Some(version), Some(split), Some(results)) =
+        (&args.root, &args.version, &args.split, &args.results)
+    else {
+        anyhow::bail!("--root, --version, --split and --results are required without --run");
+    };
+    let report = calico_eval::evaluate_results_file(root, version, split, results).with_context(|| {
+        format!(
+            "evaluating {} on {} version {} split {}",
+            results.display(),
+            root.display(),
+            version,
+            split
+        )
+    })?;
     println!("{}", serde_json::to_string_pretty(&report)?);
     eprintln!(
         "evaluated {} samples in {:.3} s",

@@ -5,12 +5,16 @@
 //! its own module with its own `Args`. The work itself is done by the library crates; this binary parses
 //! arguments, reports progress and prints results.
 
+mod attack;
 mod cluster;
+mod corrupt;
 mod eval;
+mod finetune;
 mod info;
 mod pool;
 mod pretrain;
 mod synth;
+mod table;
 mod util;
 
 use clap::{Parser, Subcommand};
@@ -37,6 +41,14 @@ enum Command {
     Pool(pool::Args),
     /// nuScenes detection metrics of a results file (equal to nuscenes-devkit), as one JSON object.
     Eval(eval::Args),
+    /// Fine-tune on a label fraction (detection or map segmentation) from a pre-training run, then evaluate.
+    Finetune(finetune::Args),
+    /// The label-efficiency table (paper Table 1 in miniature) on the synthetic world.
+    Table(table::Args),
+    /// The LiDAR spoofing attack (Sun et al. 2020) on a fine-tuned detection run: ASR per budget.
+    Attack(attack::Args),
+    /// nuScenes-C-style corruptions on a fine-tuned detection run: NDS per corruption and severity, CE, mCE.
+    Corrupt(corrupt::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -48,5 +60,9 @@ fn main() -> anyhow::Result<()> {
         Command::Cluster(args) => cluster::run(args),
         Command::Pool(args) => pool::run(args),
         Command::Eval(args) => eval::run(args),
+        Command::Finetune(args) => finetune::run(args),
+        Command::Table(args) => table::run(args),
+        Command::Attack(args) => attack::run(args),
+        Command::Corrupt(args) => corrupt::run(args),
     }
 }

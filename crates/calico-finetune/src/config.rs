@@ -1,0 +1,623 @@
+//! The strict, typed configuration of a fine-tuning run, its presets and `key=value` overrides.
+//!
+//! A run is fully described by one [`FinetuneConfig`]: the task, the label fraction, the pre-trained
+//! initialisation, the data and augmentations, the whole BEVFusion model, the optimisation and the evaluation.
+//! Every struct refuses unknown keys, so a typo fails at load time. The resolved config is written into the run
+//! folder and read back on `--resume` and by [`crate::FinetunedModel::load`].
+
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+
+use calico_geometry::BevAugmentationConfig;
+use calico_geometry::camera::{ImageAugMode, ImageAugmentationConfig};
+use calico_models::config::{BevFusionConfig, DetectionHead, Modality, NUSCENES_CLASSES};
+use calico_models::heads::SegmentationHeadConfig;
+use calico_models::lidar::OutGrid;
+use calico_pretrain::DeviceSpec;
+use calico_train::{AdamWConfig, CosineSchedule};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// The downstream task (the paper's two: 3-D detection and BEV map segmentation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Task {
+    /// 3-D object detection (TransFusion head; nuScenes mAP / NDS).
+    #[serde(rename = "det", alias = "detection")]
+    Detection,
+    /// BEV map segmentation (6 classes; IoU at BEVFusion's thresholds, mIoU).
+    #[serde(rename = "seg", alias = "segmentation")]
+    Segmentation,
+}
+
+impl Task {
+    /// The short name used on the command line and in run folder names.
+    pub fn name(self) -> &'static str {
+        match self {
+            Task::Detection => "det",
+            Task::Segmentation => "seg",
+        }
+    }
+}
+
+impl FromStr for Task {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "det" | "detection" => Ok(Task::Detection),
+            "seg" | "segmentation" => Ok(Task::Segmentation),
+            _ => Err(Error::InvalidArgument(format!(
+                "unknown task `{s}` (expected det or seg)"
+            ))),
+        }
+    }
+}
+
+/// The short name of a modality (`lidar`, `camera`, `fusion`).
+pub fn modality_name(m: Modality) -> &'static str {
+    match m {
+        Modality::Lidar => "lidar",
+        Modality::Camera => "camera",
+        Modality::Fusion => "fusion",
+    }
+}
+
+/// Parses `lidar`, `camera` or `fusion`.
+pub fn parse_modality(s: &str) -> Result<Modality> {
+    match s {
+        "lidar" => Ok(Modality::Lidar),
+        "camera" => Ok(Modality::Camera),
+        "fusion" => Ok(Modality::Fusion),
+        _ => Err(Error::InvalidArgument(format!(
+            "unknown modality `{s}` (expected lidar, camera or fusion)"
+        ))),
+    }
+}
+
+/// The named presets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Preset {
+    /// CPU-sized, on the built-in synthetic world.
+    Tiny,
+    /// BEVFusion's fine-tune setup on nuScenes (spec §2.5).
+    Nuscenes,
+}
+
+impl FromStr for Preset {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "tiny" => Ok(Preset::Tiny),
+            "nuscenes" => Ok(Preset::Nuscenes),
+            _ => Err(Error::InvalidArgument(format!(
+                "unknown preset `{s}` (expected tiny or nuscenes)"
+            ))),
+        }
+    }
+}
+
+/// Where the labelled keyframes and the evaluation keyframes come from, and how they are augmented.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FinetuneDataConfig {
+    /// Dataset root of the training split.
+    pub root: PathBuf,
+    /// Table folder name (`v1.0-trainval`, ...).
+    pub version: String,
+    /// The split the label fraction is taken from (`train`, or `synth_train` on the synthetic world).
+    pub train_split: String,
+    /// Dataset root of the evaluation split (default: `root`).
+    pub eval_root: Option<PathBuf>,
+    /// The evaluation split (`val`, `synth_val`); evaluated whole, as the devkit requires.
+    pub eval_split: String,
+    /// LiDAR sweeps aggregated per keyframe, keyframe included (BEVFusion: 10).
+    pub sweeps: usize,
+    /// Close-point removal radius (square), metres.
+    pub min_distance_m: f32,
+    /// Data-loading worker threads.
+    pub workers: usize,
+    /// Batches each worker may prepare ahead of the compute.
+    pub prefetch_batches: usize,
+    /// Keep decoded training samples in memory (small label fractions; off for nuScenes).
+    pub cache_samples: bool,
+    /// BEVFusion's global rotation / scale / translation / flip of points and boxes (training only).
+    pub augmentation: BevAugmentationConfig,
+    /// Image augmentation in training (undone by the LSS geometry).
+    pub image_train: ImageAugmentationConfig,
+    /// Image resize / crop at test time.
+    pub image_test: ImageAugmentationConfig,
+}
+
+/// Optimisation of the fine-tune.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Passes over the labelled keyframes.
+    pub epochs: usize,
+    /// Keyframes per batch (the last incomplete batch of an epoch is dropped).
+    pub batch_size: usize,
+    /// AdamW.
+    pub optim: AdamWConfig,
+    /// Linear warm-up then cosine decay over all steps.
+    pub schedule: CosineSchedule,
+    /// Train for at least this many steps: when the label fraction is small, the epochs are raised so every
+    /// fraction gets the same number of optimizer steps at least (0 disables it).
+    pub min_steps: u64,
+    /// Stop after this many steps in total (the schedule still spans all epochs).
+    pub max_steps: Option<u64>,
+    /// Write `checkpoints/last.safetensors` every this many steps (and at the end).
+    pub checkpoint_every_steps: u64,
+}
+
+/// How the finished run is evaluated.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalConfig {
+    /// Keyframes per forward pass.
+    pub batch_size: usize,
+    /// Detections below this score are dropped before writing the submission.
+    pub score_threshold: f32,
+}
+
+/// Everything that determines a fine-tuning run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FinetuneConfig {
+    /// Master seed: initial weights of the random parts, shuffling and augmentations derive from it.
+    pub seed: u64,
+    /// The task.
+    pub task: Task,
+    /// Label fraction in (0, 1]: every `round(1/fraction)`-th scene of the training split (spec §6).
+    pub fraction: f64,
+    /// A pre-training run folder (`runs/pretrain-<method>-...`) whose encoders initialise the model; `None`
+    /// is random initialisation.
+    pub init: Option<PathBuf>,
+    /// The compute device.
+    pub device: DeviceSpec,
+    /// Data and augmentation (no ground-truth paste: only the fraction's own boxes are ever seen).
+    pub data: FinetuneDataConfig,
+    /// The whole model (encoders, fuser, decoder, the task's head).
+    pub model: BevFusionConfig,
+    /// Optimisation.
+    pub train: TrainConfig,
+    /// Evaluation.
+    pub eval: EvalConfig,
+}
+
+/// The tiny model of `task` and `modality`: calico-models' tiny encoders (LiDAR 96 ch @ 128x128, 0.8 m;
+/// camera 16 ch on the same grid), tiny decoder, and a TransFusion head or a 100x100 @ 1 m map head.
+pub fn tiny_model(task: Task, modality: Modality) -> Result<BevFusionConfig> {
+    let mut cfg = match modality {
+        Modality::Lidar => BevFusionConfig::tiny_lidar(NUSCENES_CLASSES.len()),
+        Modality::Fusion => BevFusionConfig::tiny(NUSCENES_CLASSES.len()),
+        Modality::Camera => {
+            let mut c = BevFusionConfig::tiny(NUSCENES_CLASSES.len());
+            c.modality = Modality::Camera;
+            c.lidar = None;
+            c.fuser = None;
+            let cam = c.camera.as_ref().map(|c| c.vtransform.out_channels).unwrap_or(16);
+            c.decoder = Some(calico_models::config::tiny_decoder(cam));
+            if let Some(DetectionHead::TransFusion(t)) = c.heads.object.as_mut() {
+                t.in_channels = c
+                    .decoder
+                    .as_ref()
+                    .map(|d| d.neck.total_out_channels())
+                    .unwrap_or(64);
+            }
+            c
+        }
+    };
+    set_task_heads(&mut cfg, task, tiny_map_grid());
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+/// The map head's output grid of the tiny preset: [-50, 50] m at 1 m (100x100).
+pub fn tiny_map_grid() -> OutGrid {
+    OutGrid {
+        x_range_m: [-50.0, 50.0],
+        y_range_m: [-50.0, 50.0],
+        cell_m: 1.0,
+        nx: 100,
+        ny: 100,
+    }
+}
+
+/// Keeps the head of `task` only: detection drops the map head, segmentation replaces the detection head by a
+/// map head on `map_grid`.
+pub fn set_task_heads(cfg: &mut BevFusionConfig, task: Task, map_grid: OutGrid) {
+    let c = head_in_channels(cfg);
+    match task {
+        Task::Detection => cfg.heads.map = None,
+        Task::Segmentation => {
+            cfg.heads.object = None;
+            let mut map = SegmentationHeadConfig::nuscenes(c);
+            map.output_grid = map_grid;
+            cfg.heads.map = Some(map);
+        }
+    }
+}
+
+fn head_in_channels(cfg: &BevFusionConfig) -> usize {
+    if let Some(d) = &cfg.decoder {
+        return d.neck.total_out_channels();
+    }
+    match (&cfg.fuser, &cfg.lidar, &cfg.camera) {
+        (Some(f), _, _) => f.out_channels,
+        (None, Some(l), _) => l.out_channels(),
+        (None, None, Some(c)) => c.vtransform.out_channels,
+        _ => 0,
+    }
+}
+
+impl FinetuneConfig {
+    /// The config of a preset for `task` and `modality`.
+    pub fn preset(preset: Preset, task: Task, modality: Modality) -> Result<Self> {
+        let mut cfg = match preset {
+            Preset::Tiny => Self::tiny(),
+            Preset::Nuscenes => Self::nuscenes(),
+        };
+        cfg.set_task_modality(preset, task, modality)?;
+        Ok(cfg)
+    }
+
+    /// CPU-sized, the default: LiDAR-only detection on the synthetic world in `data/synthetic` (keyframe sweep,
+    /// `synth_train` / `synth_val`), the tiny model, AdamW lr 2e-3 wd 0.01 clip 35, cosine with a 10-step
+    /// warm-up, batch 2, 20 epochs (at least 60 steps), BEVFusion's fine-tune augmentation.
+    pub fn tiny() -> Self {
+        let image_train = ImageAugmentationConfig {
+            final_size_wh_px: [176, 64],
+            resize_range: [0.44, 0.52],
+            bottom_crop_range: [0.0, 0.0],
+            rotate_range_deg: [-5.4, 5.4],
+            flip_prob: 0.5,
+            mode: ImageAugMode::Random,
+        };
+        let image_test = ImageAugmentationConfig {
+            resize_range: [0.48, 0.48],
+            rotate_range_deg: [0.0, 0.0],
+            flip_prob: 0.0,
+            mode: ImageAugMode::Deterministic,
+            ..image_train
+        };
+        FinetuneConfig {
+            seed: 0,
+            task: Task::Detection,
+            fraction: 1.0,
+            init: None,
+            device: DeviceSpec::Cpu,
+            data: FinetuneDataConfig {
+                root: PathBuf::from("data/synthetic"),
+                version: "v1.0-trainval".into(),
+                train_split: "synth_train".into(),
+                eval_root: None,
+                eval_split: "synth_val".into(),
+                sweeps: 1,
+                min_distance_m: 1.0,
+                workers: 2,
+                prefetch_batches: 2,
+                cache_samples: true,
+                augmentation: BevAugmentationConfig::bevfusion_finetune(),
+                image_train,
+                image_test,
+            },
+            model: BevFusionConfig::tiny_lidar(NUSCENES_CLASSES.len()),
+            train: TrainConfig {
+                epochs: 20,
+                batch_size: 2,
+                optim: AdamWConfig {
+                    lr: 2e-3,
+                    ..AdamWConfig::calico_pretrain()
+                },
+                schedule: CosineSchedule {
+                    warmup_steps: 10,
+                    warmup_ratio: 1.0 / 3.0,
+                    min_ratio: 1e-2,
+                },
+                min_steps: 60,
+                max_steps: None,
+                checkpoint_every_steps: 20,
+            },
+            eval: EvalConfig {
+                batch_size: 2,
+                score_threshold: 0.0,
+            },
+        }
+    }
+
+    /// BEVFusion's fine-tune defaults on nuScenes (spec §2.5): LiDAR-only PointPillars + TransFusion, 10
+    /// sweeps, AdamW lr 1e-4 wd 0.01 clip 35, 20 epochs, batch 4; [`FinetuneConfig::preset`] with fusion
+    /// switches to lr 2e-4 and 6 epochs. The cosine schedule (500-step warm-up from 1/3, min 1e-3) stands in
+    /// for the LiDAR-only cyclic schedule. No GT paste (BEVFusion's ObjectPaste would leak labels from
+    /// outside the fraction unless its database were rebuilt).
+    pub fn nuscenes() -> Self {
+        let tiny = Self::tiny();
+        FinetuneConfig {
+            data: FinetuneDataConfig {
+                root: PathBuf::from("data/nuscenes"),
+                train_split: "train".into(),
+                eval_split: "val".into(),
+                sweeps: 10,
+                workers: 4,
+                cache_samples: false,
+                image_train: ImageAugmentationConfig::bevfusion_train(),
+                image_test: ImageAugmentationConfig::bevfusion_test(),
+                ..tiny.data
+            },
+            model: BevFusionConfig::nuscenes_lidar(),
+            train: TrainConfig {
+                epochs: 20,
+                batch_size: 4,
+                optim: AdamWConfig::calico_pretrain(),
+                schedule: CosineSchedule {
+                    warmup_steps: 500,
+                    warmup_ratio: 1.0 / 3.0,
+                    min_ratio: 1e-3,
+                },
+                min_steps: 0,
+                max_steps: None,
+                checkpoint_every_steps: 500,
+            },
+            eval: EvalConfig {
+                batch_size: 4,
+                score_threshold: 0.0,
+            },
+            ..tiny
+        }
+    }
+
+    /// Rebuilds the model for `task` and `modality` at the preset's sizes (and the preset's fusion schedule).
+    pub fn set_task_modality(&mut self, preset: Preset, task: Task, modality: Modality) -> Result<()> {
+        self.task = task;
+        self.model = match preset {
+            Preset::Tiny => tiny_model(task, modality)?,
+            Preset::Nuscenes => {
+                let mut m = match modality {
+                    Modality::Lidar => BevFusionConfig::nuscenes_lidar(),
+                    Modality::Fusion => BevFusionConfig::nuscenes(),
+                    Modality::Camera => {
+                        return Err(Error::InvalidArgument(
+                            "the nuscenes preset has no camera-only model".into(),
+                        ));
+                    }
+                };
+                let map = SegmentationHeadConfig::nuscenes(0).output_grid;
+                set_task_heads(&mut m, task, map);
+                if modality == Modality::Fusion {
+                    self.train.optim.lr = 2e-4;
+                    self.train.epochs = 6;
+                }
+                m
+            }
+        };
+        Ok(())
+    }
+
+    /// The model's modality.
+    pub fn modality(&self) -> Modality {
+        self.model.modality
+    }
+
+    /// The name of the init (`none`, or the pre-training run folder's name).
+    pub fn init_name(&self) -> String {
+        match &self.init {
+            None => "none".into(),
+            Some(p) => p
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "init".into()),
+        }
+    }
+
+    /// The default run folder name: `finetune-<task>-<modality>-<init>-f<fraction>-s<seed>`.
+    pub fn run_name(&self) -> String {
+        format!(
+            "finetune-{}-{}-{}-f{}-s{}",
+            self.task.name(),
+            modality_name(self.modality()),
+            self.init_name(),
+            self.fraction,
+            self.seed
+        )
+    }
+
+    /// The evaluation dataset root.
+    pub fn eval_root(&self) -> &Path {
+        self.data.eval_root.as_deref().unwrap_or(&self.data.root)
+    }
+
+    /// Parses a TOML document (`origin` names it in errors); unknown keys are refused.
+    pub fn from_toml_str(text: &str, origin: &Path) -> Result<Self> {
+        let cfg: Self = toml::from_str(text).map_err(|e| Error::Config {
+            path: origin.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Reads a TOML file.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(crate::error::io_err("read", path))?;
+        Self::from_toml_str(&text, path)
+    }
+
+    /// The config as a TOML document.
+    pub fn to_toml(&self) -> Result<String> {
+        toml::to_string_pretty(self).map_err(|e| Error::Config {
+            path: PathBuf::from("<memory>"),
+            reason: e.to_string(),
+        })
+    }
+
+    /// Applies `key=value` overrides with dotted keys (`train.epochs=3`, `data.root="/data/nuscenes"`,
+    /// `fraction=0.05`). Values are TOML; a value that does not parse as TOML is taken as a string. The result
+    /// is re-checked strictly, so an unknown key fails.
+    pub fn with_overrides<S: AsRef<str>>(&self, overrides: &[S]) -> Result<Self> {
+        let mut table = toml::Table::try_from(self).map_err(|e| Error::Config {
+            path: PathBuf::from("<memory>"),
+            reason: e.to_string(),
+        })?;
+        for raw in overrides {
+            let raw = raw.as_ref();
+            let (key, value) = raw.split_once('=').ok_or_else(|| Error::Override {
+                key: raw.into(),
+                reason: "expected key=value".into(),
+            })?;
+            set_dotted(&mut table, key.trim(), parse_value(value.trim()))?;
+        }
+        let cfg: Self = table.try_into().map_err(|e: toml::de::Error| Error::Config {
+            path: PathBuf::from("<overrides>"),
+            reason: e.to_string(),
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks the ranges the sub-configs do not check themselves.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |what: &str| Err(Error::InvalidArgument(what.to_string()));
+        if !(self.fraction > 0.0 && self.fraction <= 1.0) {
+            return bad("fraction must be in (0, 1]");
+        }
+        if self.data.sweeps == 0 || self.data.workers == 0 || self.data.prefetch_batches == 0 {
+            return bad("data.sweeps, data.workers and data.prefetch_batches must be at least 1");
+        }
+        let t = &self.train;
+        if t.epochs == 0 || t.batch_size == 0 || t.checkpoint_every_steps == 0 || self.eval.batch_size == 0 {
+            return bad(
+                "train.epochs, train.batch_size, train.checkpoint_every_steps, eval.batch_size must be >= 1",
+            );
+        }
+        match self.task {
+            Task::Detection if self.model.heads.object.is_none() => {
+                return bad("task det needs model.heads.object");
+            }
+            Task::Segmentation if self.model.heads.map.is_none() => {
+                return bad("task seg needs model.heads.map");
+            }
+            _ => {}
+        }
+        if let Some(cam) = &self.model.camera {
+            let [w, h] = self.data.image_train.final_size_wh_px;
+            let [wt, ht] = self.data.image_test.final_size_wh_px;
+            let want = cam.vtransform.image_size_hw_px;
+            if [h as usize, w as usize] != want || [ht as usize, wt as usize] != want {
+                return bad(
+                    "data.image_train/image_test final_size_wh_px must equal the camera's image size",
+                );
+            }
+        }
+        self.data.augmentation.validate()?;
+        self.data.image_train.validate()?;
+        self.data.image_test.validate()?;
+        self.model.validate()?;
+        Ok(())
+    }
+}
+
+/// A TOML value from override text; text that is not TOML is a string.
+fn parse_value(raw: &str) -> toml::Value {
+    match format!("v = {raw}").parse::<toml::Table>() {
+        Ok(mut t) => t
+            .remove("v")
+            .unwrap_or_else(|| toml::Value::String(raw.to_string())),
+        Err(_) => toml::Value::String(raw.to_string()),
+    }
+}
+
+/// Sets `a.b.c = value` in `table`; every parent must already be a table.
+fn set_dotted(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()> {
+    let parts: Vec<&str> = key.split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        return Err(Error::Override {
+            key: key.into(),
+            reason: "empty key segment".into(),
+        });
+    }
+    let (leaf, parents) = parts.split_last().ok_or_else(|| Error::Override {
+        key: key.into(),
+        reason: "empty key".into(),
+    })?;
+    let mut cur = table;
+    for (i, p) in parents.iter().enumerate() {
+        let at = parts[..=i].join(".");
+        cur = match cur.get_mut(*p) {
+            Some(toml::Value::Table(t)) => t,
+            Some(_) => {
+                return Err(Error::Override {
+                    key: key.into(),
+                    reason: format!("`{at}` is not a table"),
+                });
+            }
+            None => {
+                return Err(Error::Override {
+                    key: key.into(),
+                    reason: format!("unknown key `{at}`"),
+                });
+            }
+        };
+    }
+    cur.insert((*leaf).to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn config_round_trips_and_refuses_unknown_keys() {
+        for (task, m) in [
+            (Task::Detection, Modality::Lidar),
+            (Task::Segmentation, Modality::Fusion),
+            (Task::Detection, Modality::Fusion),
+        ] {
+            let cfg = FinetuneConfig::preset(Preset::Tiny, task, m).unwrap();
+            let text = cfg.to_toml().unwrap();
+            assert_eq!(
+                FinetuneConfig::from_toml_str(&text, Path::new("c.toml")).unwrap(),
+                cfg
+            );
+            let err = FinetuneConfig::from_toml_str(&format!("{text}\nepochz = 3\n"), Path::new("c.toml"))
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains("epochz"), "{err}");
+        }
+        let n = FinetuneConfig::preset(Preset::Nuscenes, Task::Detection, Modality::Fusion).unwrap();
+        assert_eq!((n.train.optim.lr, n.train.epochs, n.data.sweeps), (2e-4, 6, 10));
+        let text = n.to_toml().unwrap();
+        assert_eq!(
+            FinetuneConfig::from_toml_str(&text, Path::new("n.toml")).unwrap(),
+            n
+        );
+    }
+
+    #[test]
+    fn overrides_and_names() {
+        let cfg = FinetuneConfig::tiny()
+            .with_overrides(&["fraction=0.05", "train.epochs=3", "task=\"seg\"", "seed=4"])
+            .unwrap_err();
+        // task=seg without a map head is refused by validate.
+        assert!(cfg.to_string().contains("map"), "{cfg}");
+        let cfg = FinetuneConfig::tiny()
+            .with_overrides(&[
+                "fraction=0.05",
+                "train.epochs=3",
+                "seed=4",
+                "init=\"runs/pretrain-prc-0\"",
+            ])
+            .unwrap();
+        assert_eq!((cfg.fraction, cfg.train.epochs, cfg.seed), (0.05, 3, 4));
+        assert_eq!(cfg.run_name(), "finetune-det-lidar-pretrain-prc-0-f0.05-s4");
+        assert!(
+            FinetuneConfig::tiny()
+                .with_overrides(&["train.epochz=3"])
+                .is_err()
+        );
+        assert!(FinetuneConfig::tiny().with_overrides(&["fraction=0"]).is_err());
+        assert_eq!("segmentation".parse::<Task>().unwrap(), Task::Segmentation);
+        assert!("cls".parse::<Task>().is_err());
+        assert_eq!(parse_modality("fusion").unwrap(), Modality::Fusion);
+    }
+}

@@ -1,0 +1,82 @@
+//! Fine-tuning pre-trained BEV encoders on a fraction of the labels, for 3-D detection and BEV map
+//! segmentation, with nuScenes evaluation and the label-efficiency table.
+//!
+//! # Overview
+//!
+//! - [`FinetuneConfig`] (strict TOML; presets [`FinetuneConfig::tiny`], the CPU default on the synthetic
+//!   world, and [`FinetuneConfig::nuscenes`], BEVFusion's fine-tune defaults; dotted overrides with
+//!   [`FinetuneConfig::with_overrides`]): the [`Task`], the label fraction, the pre-trained init, the data and
+//!   augmentations, the whole BEVFusion model ([`calico_models::config::BevFusionConfig`]), optimisation and
+//!   evaluation.
+//! - [`FinetuneData`] opens the label fraction (every `round(1/f)`-th scene of the training split, spec §6);
+//!   [`build_batch`] makes the typed [`TrainBatch`] of a step, with BEVFusion's global rotation / scale /
+//!   translation / flip applied to points, boxes, camera geometry and map targets alike.
+//! - [`load_init`] puts a pre-training run's encoders in place (`encoders.lidar.*` from its LiDAR stage,
+//!   `encoders.camera.*` from its camera stage), after checking that the run's encoder configs equal the
+//!   model's; fuser, decoder and heads stay random.
+//! - [`run`] / [`resume`]: the run folder (`config.toml`, `init.json`, `metrics.jsonl`, `loss.png`,
+//!   `checkpoints/{last,final}.safetensors`, `summary.json`), then the evaluation: `results_nusc.json` in
+//!   the official submission format and `metrics.json` (detection: the `cargo xtask eval` object;
+//!   segmentation: IoU per class at BEVFusion's thresholds and mIoU).
+//! - [`FinetunedModel`] opens a run folder for inference: evaluation samples, detections, submission,
+//!   metrics (the API the robustness harness builds on).
+//! - [`table`]: the paper's label-efficiency table in miniature (pre-training every method, fine-tuning every
+//!   row × fraction × seed, mean ± std, Markdown, JSON and PNG).
+//!
+//! A key design decision: a training batch is a pure function of `(seed, epoch, batch index)`, as in
+//! calico-pretrain. The keyframe order of an epoch, every augmentation and every image warp come from ChaCha8
+//! generators keyed by those numbers, so prefetch workers may build batches in any order, the same seed gives
+//! the same losses, and a run stopped and resumed from its checkpoint (weights, AdamW moments, step and the
+//! checked data position) continues exactly. There is no ground-truth paste: only the fraction's own keyframes
+//! are ever loaded, so no label from outside the fraction reaches the model.
+//!
+//! # Example
+//!
+//! ```
+//! use calico_finetune::{FinetuneConfig, Preset, Task};
+//! use calico_models::config::Modality;
+//! use std::path::Path;
+//!
+//! let cfg = FinetuneConfig::preset(Preset::Tiny, Task::Segmentation, Modality::Fusion)?
+//!     .with_overrides(&["fraction=0.05", "seed=2", "train.epochs=4"])?;
+//! assert_eq!(cfg.run_name(), "finetune-seg-fusion-none-f0.05-s2");
+//! assert!(cfg.model.heads.map.is_some() && cfg.model.heads.object.is_none());
+//! // The resolved config round-trips through TOML, and unknown keys are refused.
+//! let text = cfg.to_toml()?;
+//! assert_eq!(FinetuneConfig::from_toml_str(&text, Path::new("run/config.toml"))?, cfg);
+//! assert!(cfg.with_overrides(&["train.epochz=3"]).is_err());
+//! # Ok::<(), calico_finetune::Error>(())
+//! ```
+//!
+//! Sibling crates: calico-models (the network), calico-pretrain (the runs whose encoders are loaded),
+//! calico-data (reader, splits, map targets), calico-eval (metrics and the submission format), calico-train
+//! (run plumbing), calico-sim (the synthetic world of the table).
+#![deny(missing_docs)]
+#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
+
+mod config;
+mod data;
+mod error;
+mod model;
+mod predict;
+pub mod table;
+mod table_report;
+mod train;
+
+pub use config::{
+    EvalConfig, FinetuneConfig, FinetuneDataConfig, Preset, Task, TrainConfig, modality_name, parse_modality,
+    set_task_heads, tiny_map_grid, tiny_model,
+};
+pub use data::{
+    FinetuneData, ImageBatch, InputBatch, TrainBatch, augmented_points, batch_rng, build_batch, class_index,
+    epoch_order, eval_input, gt_boxes, load_options, map_target, schedule_steps, steps_per_epoch,
+};
+pub use error::{Error, Result};
+pub use model::{CAMERA_PREFIX, InitReport, LIDAR_PREFIX, LoadedPart, Network, load_init, stage_checkpoint};
+pub use predict::{
+    ClassIou, EvalOutcome, FinetunedModel, MAP_CLASS_NAMES, SegmentationReport, default_attribute,
+};
+pub use table_report::{Aggregate, CellResult, aggregate, markdown, mean_std, read_cells, write_reports};
+pub use train::{
+    FinetuneSummary, Observer, RunOptions, Silent, StepRecord, logged_losses, read_summary, resume, run,
+};

@@ -1,0 +1,304 @@
+//! Assembling the label-efficiency table from its cells: mean ± sample standard deviation over seeds, the
+//! Markdown table, `table.json` and the plots.
+
+use std::path::Path;
+
+use calico_train::Series;
+use serde::{Deserialize, Serialize};
+
+use crate::config::Task;
+use crate::error::{Error, Result, io_err};
+use crate::predict::EvalOutcome;
+use crate::table::{Row, TableConfig, outcome_values};
+
+/// The result of one fine-tune cell.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CellResult {
+    /// Row.
+    pub row: Row,
+    /// Task.
+    pub task: Task,
+    /// Label fraction.
+    pub fraction: f64,
+    /// Fine-tune seed.
+    pub seed: u64,
+    /// NDS (detection).
+    pub nds: Option<f64>,
+    /// mAP (detection).
+    pub map: Option<f64>,
+    /// mIoU (segmentation).
+    pub miou: Option<f64>,
+    /// Training wall seconds.
+    pub train_s: f64,
+    /// Evaluation wall seconds.
+    pub eval_s: f64,
+    /// Last training loss.
+    pub last_loss: Option<f64>,
+}
+
+impl CellResult {
+    /// A cell's result from its metrics.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        row: Row,
+        task: Task,
+        fraction: f64,
+        seed: u64,
+        metrics: &EvalOutcome,
+        train_s: f64,
+        eval_s: f64,
+        last_loss: Option<f64>,
+    ) -> Self {
+        let (nds, map, miou) = outcome_values(metrics);
+        CellResult {
+            row,
+            task,
+            fraction,
+            seed,
+            nds,
+            map,
+            miou,
+            train_s,
+            eval_s,
+            last_loss,
+        }
+    }
+
+    /// The result of a finished cell folder (its `summary.json` with metrics), `None` when unfinished.
+    pub fn read(dir: &Path, row: Row, task: Task, fraction: f64, seed: u64) -> Result<Option<Self>> {
+        let Some(s) = crate::train::read_summary(dir)? else {
+            return Ok(None);
+        };
+        let m = &s["metrics"];
+        if m.is_null() {
+            return Ok(None);
+        }
+        let f = |k: &str| m.get(k).and_then(|v| v.as_f64());
+        let g = |k: &str| s.get(k).and_then(|v| v.as_f64()).unwrap_or(0.0);
+        Ok(Some(CellResult {
+            row,
+            task,
+            fraction,
+            seed,
+            nds: f("NDS"),
+            map: f("mAP"),
+            miou: f("mIoU"),
+            train_s: g("train_wall_s"),
+            eval_s: g("eval_wall_s"),
+            last_loss: s.get("last_loss").and_then(|v| v.as_f64()),
+        }))
+    }
+}
+
+/// Mean and sample standard deviation (n − 1; 0 for one value) of `values`; `None` when empty.
+pub fn mean_std(values: &[f64]) -> Option<(f64, f64)> {
+    if values.is_empty() {
+        return None;
+    }
+    let n = values.len() as f64;
+    let mean = values.iter().sum::<f64>() / n;
+    let var = if values.len() > 1 {
+        values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0)
+    } else {
+        0.0
+    };
+    Some((mean, var.sqrt()))
+}
+
+/// One aggregated table entry.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Aggregate {
+    /// Row.
+    pub row: Row,
+    /// Row label.
+    pub label: String,
+    /// Label fraction.
+    pub fraction: f64,
+    /// NDS mean and std over seeds.
+    pub nds: Option<(f64, f64)>,
+    /// mAP mean and std.
+    pub map: Option<(f64, f64)>,
+    /// mIoU mean and std.
+    pub miou: Option<(f64, f64)>,
+    /// Seeds present (detection, segmentation).
+    pub seeds: (usize, usize),
+}
+
+/// Aggregates `cells` per row and fraction, in the config's row and fraction order.
+pub fn aggregate(cfg: &TableConfig, cells: &[CellResult]) -> Vec<Aggregate> {
+    let mut out = Vec::new();
+    for &row in &cfg.rows {
+        for &fraction in &cfg.fractions {
+            let of = |task: Task, f: fn(&CellResult) -> Option<f64>| -> Vec<f64> {
+                cells
+                    .iter()
+                    .filter(|c| c.row == row && c.task == task && c.fraction == fraction)
+                    .filter_map(f)
+                    .collect()
+            };
+            let nds = of(Task::Detection, |c| c.nds);
+            let miou = of(Task::Segmentation, |c| c.miou);
+            out.push(Aggregate {
+                row,
+                label: row.label().to_string(),
+                fraction,
+                nds: mean_std(&nds),
+                map: mean_std(&of(Task::Detection, |c| c.map)),
+                miou: mean_std(&miou),
+                seeds: (nds.len(), miou.len()),
+            });
+        }
+    }
+    out
+}
+
+fn cell_text(v: Option<(f64, f64)>) -> String {
+    v.map_or_else(
+        || "–".to_string(),
+        |(m, s)| format!("{:.1} ± {:.1}", 100.0 * m, 100.0 * s),
+    )
+}
+
+/// The Markdown table: one row per table row; per fraction NDS, mAP, mIoU (×100, mean ± std over seeds).
+pub fn markdown(cfg: &TableConfig, aggs: &[Aggregate]) -> String {
+    let mut s = String::from("| row |");
+    let mut rule = String::from("|---|");
+    for f in &cfg.fractions {
+        let p = 100.0 * f;
+        s.push_str(&format!(" NDS {p}% | mAP {p}% | mIoU {p}% |"));
+        rule.push_str("---|---|---|");
+    }
+    s.push('\n');
+    s.push_str(&rule);
+    s.push('\n');
+    for &row in &cfg.rows {
+        s.push_str(&format!("| {} |", row.label()));
+        for &f in &cfg.fractions {
+            let a = aggs.iter().find(|a| a.row == row && a.fraction == f);
+            let (n, m, i) = a.map_or((None, None, None), |a| (a.nds, a.map, a.miou));
+            s.push_str(&format!(
+                " {} | {} | {} |",
+                cell_text(n),
+                cell_text(m),
+                cell_text(i)
+            ));
+        }
+        s.push('\n');
+    }
+    let seeds = cfg
+        .seeds
+        .iter()
+        .map(|s| s.to_string())
+        .collect::<Vec<_>>()
+        .join(", ");
+    s.push_str(&format!(
+        "\nValues ×100, mean ± sample standard deviation over fine-tune seeds {{{seeds}}} (pre-training seed {}); \
+         – = not computed yet.\n",
+        cfg.pretrain_seed
+    ));
+    s
+}
+
+/// Writes `table.md`, `table.json`, `table.png` (NDS vs label fraction) and `table_miou.png` into `out`.
+pub fn write_reports(cfg: &TableConfig, out: &Path, cells: &[CellResult]) -> Result<()> {
+    let aggs = aggregate(cfg, cells);
+    let md = markdown(cfg, &aggs);
+    calico_train::write_atomic(&out.join("table.md"), md.as_bytes())?;
+    let json = serde_json::json!({"aggregates": aggs, "cells": cells});
+    let text = serde_json::to_string_pretty(&json).map_err(|e| Error::InvalidArgument(e.to_string()))?;
+    calico_train::write_atomic(&out.join("table.json"), text.as_bytes())?;
+    for (file, title, pick) in [
+        (
+            "table.png",
+            "NDS (x100) vs label fraction (%)",
+            (|a: &Aggregate| a.nds) as fn(&Aggregate) -> _,
+        ),
+        (
+            "table_miou.png",
+            "mIoU (x100) vs label fraction (%)",
+            |a: &Aggregate| a.miou,
+        ),
+    ] {
+        let series: Vec<Series> = cfg
+            .rows
+            .iter()
+            .map(|&row| Series {
+                name: row.label().to_string(),
+                points: aggs
+                    .iter()
+                    .filter(|a| a.row == row)
+                    .filter_map(|a| pick(a).map(|(m, _)| (100.0 * a.fraction, 100.0 * m)))
+                    .collect(),
+            })
+            .filter(|s| !s.points.is_empty())
+            .collect();
+        if !series.is_empty() {
+            calico_train::plot_series(&out.join(file), title, &series, (900, 560))?;
+        }
+    }
+    Ok(())
+}
+
+/// Reads `table.json`'s cells back (for inspection tools).
+pub fn read_cells(path: &Path) -> Result<Vec<CellResult>> {
+    let text = std::fs::read_to_string(path).map_err(io_err("read", path))?;
+    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Run {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })?;
+    serde_json::from_value(v["cells"].clone()).map_err(|e| Error::Run {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cell(row: Row, task: Task, f: f64, seed: u64, v: f64) -> CellResult {
+        CellResult {
+            row,
+            task,
+            fraction: f,
+            seed,
+            nds: (task == Task::Detection).then_some(v),
+            map: (task == Task::Detection).then_some(v / 2.0),
+            miou: (task == Task::Segmentation).then_some(v),
+            train_s: 1.0,
+            eval_s: 1.0,
+            last_loss: None,
+        }
+    }
+
+    #[test]
+    fn table_assembly_means_and_spreads() {
+        let mut cfg = TableConfig::tiny();
+        cfg.rows = vec![Row::RandLidar, Row::Calico];
+        cfg.fractions = vec![0.05, 0.1];
+        let cells = vec![
+            cell(Row::RandLidar, Task::Detection, 0.05, 0, 0.10),
+            cell(Row::RandLidar, Task::Detection, 0.05, 1, 0.20),
+            cell(Row::RandLidar, Task::Detection, 0.05, 2, 0.30),
+            cell(Row::Calico, Task::Segmentation, 0.05, 0, 0.40),
+        ];
+        let aggs = aggregate(&cfg, &cells);
+        assert_eq!(aggs.len(), 4);
+        let (m, s) = aggs[0].nds.unwrap();
+        assert!((m - 0.2).abs() < 1e-12 && (s - 0.1).abs() < 1e-12, "{m} {s}");
+        assert_eq!(aggs[0].seeds, (3, 0));
+        assert!(aggs[1].nds.is_none());
+        assert_eq!(aggs[2].miou, Some((0.4, 0.0)));
+        let md = markdown(&cfg, &aggs);
+        assert!(
+            md.contains("| Rand. Init. (L) | 20.0 ± 10.0 | 10.0 ± 5.0 | – |"),
+            "{md}"
+        );
+        assert!(md.contains("| CALICO (L+C) | – | – | 40.0 ± 0.0 |"), "{md}");
+        assert_eq!(mean_std(&[]), None);
+        let dir = tempfile::tempdir().unwrap();
+        write_reports(&cfg, dir.path(), &cells).unwrap();
+        assert_eq!(read_cells(&dir.path().join("table.json")).unwrap(), cells);
+        assert!(dir.path().join("table.png").is_file() && dir.path().join("table_miou.png").is_file());
+    }
+}

@@ -1,0 +1,302 @@
+//! End-to-end tests on a very small synthetic world: encoder loading from a pre-training checkpoint, the
+//! label fraction, determinism and exact resume, a fine-tune that learns, the submission, and segmentation.
+
+use std::path::Path;
+use std::sync::OnceLock;
+
+use calico_data::SceneDataset;
+use calico_finetune::{
+    CAMERA_PREFIX, Error, FinetuneConfig, FinetuneData, FinetunedModel, LIDAR_PREFIX, Network, Preset,
+    RunOptions, Silent, Task, build_batch, load_init, logged_losses, schedule_steps,
+};
+use calico_models::config::Modality;
+use calico_models::lidar::LidarEncoder;
+use calico_models::model::seeded_var_builder;
+use calico_pretrain::PretrainConfig;
+use calico_train::{CheckpointMeta, LoadedCheckpoint, RngState, named_vars, save_checkpoint};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarMap;
+use rand::SeedableRng;
+
+/// Five scenes of two keyframes (scene 3 is `synth_val`), sparse LiDAR, 100 x 56 images.
+fn dataset() -> &'static Path {
+    static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let mut sim = calico_sim::SimConfig::tiny();
+        sim.scenes = 5;
+        sim.keyframes_per_scene = 2;
+        sim.lidar.lead_in_sweeps = 0;
+        sim.lidar.azimuth_steps = 360;
+        sim.cameras.image_scale = 0.0625;
+        calico_sim::generate(&sim, &dir.path().join("world"), &|_| {}).unwrap();
+        dir
+    })
+    .path()
+    .join("world")
+    .leak()
+}
+
+/// A fine-tune config sized for tests: 32 x 32 BEV cells of 1.6 m, batch 2.
+fn small(task: Task, modality: Modality) -> FinetuneConfig {
+    let mut cfg = FinetuneConfig::preset(Preset::Tiny, task, modality)
+        .unwrap()
+        .with_overrides(&[
+            "model.lidar.voxelize.x_range_m=[-25.6, 25.6]",
+            "model.lidar.voxelize.y_range_m=[-25.6, 25.6]",
+            "model.lidar.voxelize.pillar_m=1.6",
+            "train.epochs=1",
+            "train.min_steps=0",
+            "train.checkpoint_every_steps=1",
+            "data.workers=2",
+        ])
+        .unwrap();
+    if let Some(map) = cfg.model.heads.map.as_mut() {
+        map.output_grid = calico_models::lidar::OutGrid {
+            x_range_m: [-24.0, 24.0],
+            y_range_m: [-24.0, 24.0],
+            cell_m: 1.5,
+            nx: 32,
+            ny: 32,
+        };
+    }
+    cfg.data.root = dataset().to_path_buf();
+    cfg.validate().unwrap();
+    cfg
+}
+
+/// A fake pre-training run folder (method `prc`) whose LiDAR encoder config is the model's and whose PRC
+/// checkpoint holds a seeded LiDAR encoder plus a projection-head tensor.
+fn fake_pretrain_run(dir: &Path, cfg: &FinetuneConfig) -> VarMap {
+    let mut pre = PretrainConfig::tiny()
+        .with_overrides(&["method=\"prc\""])
+        .unwrap();
+    pre.lidar = cfg.model.lidar.clone().unwrap();
+    std::fs::create_dir_all(dir.join("prc").join("checkpoints")).unwrap();
+    std::fs::write(dir.join("config.toml"), pre.to_toml().unwrap()).unwrap();
+    let vm = VarMap::new();
+    let vb = seeded_var_builder(&vm, 99, DType::F32, &Device::Cpu);
+    LidarEncoder::new(&pre.lidar, vb.pp("encoders").pp("lidar")).unwrap();
+    vb.pp("heads").pp("prc").get((4, 4), "weight").unwrap();
+    let meta = CheckpointMeta {
+        step: 1,
+        epoch: 0,
+        rng: RngState::of(&rand_chacha::ChaCha8Rng::seed_from_u64(0)),
+        extra: serde_json::json!({"stage": "prc"}),
+    };
+    save_checkpoint(&dir.join("prc/checkpoints/final.safetensors"), &vm, None, &meta).unwrap();
+    vm
+}
+
+fn values(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+}
+
+#[test]
+fn init_loads_exactly_the_encoder_and_leaves_the_rest_random() {
+    let cfg = small(Task::Detection, Modality::Lidar);
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("pretrain-prc");
+    let pre_vm = fake_pretrain_run(&run, &cfg);
+    let net = Network::new(&cfg).unwrap();
+    let fresh = Network::new(&cfg).unwrap();
+    let report = load_init(&net, &cfg, &run).unwrap();
+    let pre: std::collections::HashMap<String, Tensor> = named_vars(&pre_vm)
+        .into_iter()
+        .map(|(n, v)| (n, v.as_tensor().clone()))
+        .collect();
+    let (mut enc, mut other) = (0, 0);
+    for ((name, v), (_, f)) in named_vars(&net.varmap).into_iter().zip(named_vars(&fresh.varmap)) {
+        if name.starts_with(LIDAR_PREFIX) {
+            assert_eq!(values(v.as_tensor()), values(&pre[&name]), "{name}");
+            enc += 1;
+        } else {
+            assert_eq!(values(v.as_tensor()), values(f.as_tensor()), "{name} changed");
+            other += 1;
+        }
+    }
+    assert!(enc > 10 && other > 10, "{enc} {other}");
+    assert_eq!(report.loaded.len(), 1);
+    assert_eq!((report.loaded[0].tensors, report.random_tensors), (enc, other));
+    // A different encoder config is refused with a clear message, and a model with no matching encoder too.
+    let mut wide = cfg.clone();
+    if let Some(l) = wide.model.lidar.as_mut() {
+        l.voxelize.max_pillars += 1;
+    }
+    let err = load_init(&Network::new(&wide).unwrap(), &wide, &run)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("LiDAR encoder config differs"), "{err}");
+    let mut cam = FinetuneConfig::preset(Preset::Tiny, Task::Detection, Modality::Camera).unwrap();
+    cam.model.camera = Some(small_camera());
+    let err = load_init(&Network::new(&cam).unwrap(), &cam, &run).unwrap_err();
+    assert!(
+        matches!(err, Error::Init { .. }) && err.to_string().contains("no tensor"),
+        "{err}"
+    );
+    let _ = CAMERA_PREFIX;
+}
+
+#[test]
+fn training_batches_hold_only_the_fraction() {
+    let mut cfg = small(Task::Detection, Modality::Lidar);
+    cfg.fraction = 0.5;
+    let data = FinetuneData::open(&cfg).unwrap();
+    // synth_train = scenes 0, 1, 2, 4 (scene 3 is val); half of them = every 2nd: scenes 0 and 2.
+    let names = data.scene_names();
+    assert_eq!(names.len(), 2, "{names:?}");
+    let nusc = data.split().nuscenes().clone();
+    let allowed: Vec<String> = data
+        .split()
+        .sample_indices()
+        .iter()
+        .map(|&s| nusc.tables().sample[s].token.clone())
+        .collect();
+    assert_eq!(allowed.len(), 4);
+    let (per_epoch, _) = schedule_steps(&cfg, data.len()).unwrap();
+    let mut seen = std::collections::HashSet::new();
+    for step in 0..2 * per_epoch {
+        let b = build_batch(&data, &cfg, step).unwrap();
+        for (token, boxes) in b.input.tokens.iter().zip(&b.boxes) {
+            assert!(allowed.contains(token), "{token} is outside the fraction");
+            let s = nusc.sample_index(token).unwrap();
+            let anns = data.split().get(
+                data.split()
+                    .sample_indices()
+                    .iter()
+                    .position(|&x| x == s)
+                    .unwrap(),
+            );
+            assert!(boxes.len() <= anns.unwrap().annotations.len());
+            seen.insert(token.clone());
+        }
+    }
+    assert_eq!(seen.len(), 4);
+    // Same step, same batch (a pure function of seed, epoch, index).
+    let (a, b) = (
+        build_batch(&data, &cfg, 1).unwrap(),
+        build_batch(&data, &cfg, 1).unwrap(),
+    );
+    assert_eq!(a.input.points, b.input.points);
+}
+
+fn losses(dir: &Path) -> Vec<f64> {
+    logged_losses(&dir.join("metrics.jsonl"))
+        .unwrap()
+        .into_iter()
+        .map(|p| p.1)
+        .collect()
+}
+
+#[test]
+fn same_seed_same_losses_and_resume_is_exact() {
+    let mut cfg = small(Task::Detection, Modality::Lidar);
+    cfg.train.max_steps = Some(4);
+    let tmp = tempfile::tempdir().unwrap();
+    let skip = RunOptions {
+        skip_eval: true,
+        ..Default::default()
+    };
+    let (a, b, c) = (tmp.path().join("a"), tmp.path().join("b"), tmp.path().join("c"));
+    calico_finetune::run(&cfg, &a, &skip, &mut Silent).unwrap();
+    calico_finetune::run(&cfg, &b, &skip, &mut Silent).unwrap();
+    assert_eq!(losses(&a), losses(&b));
+    assert_eq!(losses(&a).len(), 4);
+    let stop = RunOptions {
+        stop_at_step: Some(2),
+        ..skip.clone()
+    };
+    let s = calico_finetune::run(&cfg, &c, &stop, &mut Silent).unwrap();
+    assert!(s.stopped && s.metrics.is_none());
+    assert!(matches!(
+        calico_finetune::run(&cfg, &c, &skip, &mut Silent),
+        Err(Error::Run { .. })
+    ));
+    calico_finetune::resume(&c, &skip, &mut Silent).unwrap();
+    assert_eq!(losses(&a), losses(&c));
+    let wa = LoadedCheckpoint::read(&a.join("checkpoints/final.safetensors"), &Device::Cpu).unwrap();
+    let wc = LoadedCheckpoint::read(&c.join("checkpoints/final.safetensors"), &Device::Cpu).unwrap();
+    let net = Network::new(&cfg).unwrap();
+    for (name, _) in named_vars(&net.varmap) {
+        let key = format!("model.{name}");
+        assert_eq!(
+            values(wa.tensor(&key).unwrap()),
+            values(wc.tensor(&key).unwrap()),
+            "{key}"
+        );
+    }
+    // Another seed gives other losses.
+    let mut other = cfg.clone();
+    other.seed = 1;
+    calico_finetune::run(&other, &tmp.path().join("d"), &skip, &mut Silent).unwrap();
+    assert_ne!(losses(&a), losses(&tmp.path().join("d")));
+}
+
+#[test]
+fn a_tiny_finetune_lowers_its_loss_and_writes_a_valid_submission() {
+    let mut cfg = small(Task::Detection, Modality::Lidar);
+    cfg.fraction = 0.5;
+    cfg.train.max_steps = Some(14);
+    cfg.train.epochs = 7;
+    cfg.data.augmentation = calico_geometry::BevAugmentationConfig::none();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("run");
+    let s = calico_finetune::run(&cfg, &dir, &RunOptions::default(), &mut Silent).unwrap();
+    let l = losses(&dir);
+    let (head, tail) = ((l[0] + l[1]) / 2.0, (l[l.len() - 2] + l[l.len() - 1]) / 2.0);
+    assert!(tail < 0.7 * head, "loss {head} -> {tail}: {l:?}");
+    assert!(s.metrics.and_then(|m| m.detection()).is_some());
+    // The written submission validates, round-trips, and re-evaluates to the same metrics.
+    let sub = calico_eval::read_results(&dir.join("results_nusc.json")).unwrap();
+    let model = FinetunedModel::load(&dir).unwrap();
+    let samples = model.eval_samples().unwrap();
+    assert_eq!(samples.len(), 2);
+    let dets = model.predict(&samples).unwrap();
+    let again = model.submission(&samples, &dets).unwrap();
+    assert_eq!(again, sub);
+    assert!(sub.num_boxes() > 0);
+    let report = model.evaluate(&again).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(json["NDS"].as_f64().unwrap(), report.nds);
+    let by_file = calico_eval::evaluate_results_file(
+        dataset(),
+        "v1.0-trainval",
+        "synth_val",
+        &dir.join("results_nusc.json"),
+    )
+    .unwrap();
+    assert_eq!(by_file.nds, report.nds);
+}
+
+#[test]
+fn segmentation_fusion_runs_and_reports_miou() {
+    let mut cfg = small(Task::Segmentation, Modality::Fusion);
+    cfg.model.camera = Some(small_camera());
+    cfg.data.image_train.final_size_wh_px = [88, 32];
+    cfg.data.image_test.final_size_wh_px = [88, 32];
+    cfg.data.image_train.resize_range = [0.9, 1.0];
+    cfg.data.image_test.resize_range = [0.95, 0.95];
+    cfg.train.max_steps = Some(2);
+    cfg.validate().unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("seg");
+    let s = calico_finetune::run(&cfg, &dir, &RunOptions::default(), &mut Silent).unwrap();
+    let miou = s.metrics.and_then(|m| m.miou()).unwrap();
+    assert!((0.0..=1.0).contains(&miou));
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(json["per_class"].as_array().unwrap().len(), 6);
+    assert_eq!(json["thresholds"].as_array().unwrap().len(), 7);
+}
+
+/// The tiny camera encoder on the test grid (32 x 32 @ 1.6 m) with 88 x 32 images.
+fn small_camera() -> calico_models::camera::CameraEncoderConfig {
+    let mut c = calico_models::camera::CameraEncoderConfig::tiny();
+    c.vtransform.image_size_hw_px = [32, 88];
+    c.vtransform.feature_size_hw = [4, 11];
+    c.vtransform.downsample = 1;
+    c.vtransform.grid.x_bound_m = [-25.6, 25.6, 1.6];
+    c.vtransform.grid.y_bound_m = [-25.6, 25.6, 1.6];
+    c
+}

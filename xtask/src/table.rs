@@ -1,0 +1,136 @@
+//! `cargo xtask table`: the paper's label-efficiency table (Table 1) in miniature on the synthetic world.
+//!
+//! Generates (once) a training world and a separate evaluation world, pre-trains every method once (fixed
+//! pre-training seed), fine-tunes every row × label fraction × seed for detection and map segmentation,
+//! evaluates each, and writes `table.md` (mean ± std over seeds of NDS, mAP and mIoU), `table.json`,
+//! `table.png` and `table_miou.png` into the table folder (default `runs/table`, `runs/table-quick` with
+//! `--quick`). Everything is cached: rerunning the command skips finished cells and resumes the rest, and the
+//! reports are rewritten after every cell. `--quick` runs one fraction and one seed on a small world with very
+//! short schedules (a smoke test of the whole pipeline; its numbers mean nothing).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use calico_finetune::table::{TableConfig, TableObserver, run_table};
+use calico_finetune::{Observer, StepRecord};
+
+/// Arguments of `cargo xtask table`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// One fraction, one seed, tiny schedules: a few minutes.
+    #[arg(long)]
+    quick: bool,
+    /// Number of fine-tune seeds (0, 1, ...).
+    #[arg(long)]
+    seeds: Option<u64>,
+    /// Label fractions in percent, comma-separated (`5,10,20`).
+    #[arg(long, value_delimiter = ',')]
+    fractions: Option<Vec<f64>>,
+    /// Table folder (default `runs/table`, or `runs/table-quick`).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Extra overrides of every fine-tune (`--set-finetune train.max_steps=40`).
+    #[arg(long = "set-finetune", value_name = "KEY=VALUE")]
+    set_finetune: Vec<String>,
+    /// Extra overrides of every pre-training (`--set-pretrain loss.prc_tau=0.2`).
+    #[arg(long = "set-pretrain", value_name = "KEY=VALUE")]
+    set_pretrain: Vec<String>,
+    /// Print the resolved table config and exit.
+    #[arg(long)]
+    print_config: bool,
+    /// Instead of the cells: the robustness comparison (spoofing ASR, mCE) of Rand. Init., PRC, PRC + BEVDistill
+    /// and CALICO in the table folder (plan: `<out>/robustness.toml`); writes robustness.{md,json,png}.
+    #[arg(long)]
+    robustness: bool,
+}
+
+struct Log {
+    t0: Instant,
+}
+
+impl Observer for Log {
+    fn step(&mut self, r: &StepRecord) {
+        if r.step == 1 || r.step.is_multiple_of(10) || r.step == r.total_steps {
+            println!(
+                "    step {:>3}/{} loss {:.4} lr {:.2e} {:.2} frames/s",
+                r.step, r.total_steps, r.loss, r.lr, r.frames_per_s
+            );
+        }
+    }
+
+    fn message(&mut self, text: &str) {
+        println!("    {text}");
+    }
+}
+
+impl TableObserver for Log {
+    fn phase(&mut self, text: &str) {
+        println!("[{:>7.1} s] {text}", self.t0.elapsed().as_secs_f64());
+    }
+}
+
+/// Runs `cargo xtask table`.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let root = crate::util::project_root();
+    let mut cfg = if args.quick {
+        TableConfig::quick()
+    } else {
+        TableConfig::tiny()
+    };
+    if let Some(n) = args.seeds {
+        cfg.seeds = (0..n).collect();
+    }
+    if let Some(f) = &args.fractions {
+        cfg.fractions = f.iter().map(|p| p / 100.0).collect();
+    }
+    cfg.finetune_overrides.extend(args.set_finetune.iter().cloned());
+    cfg.pretrain_overrides.extend(args.set_pretrain.iter().cloned());
+    cfg.validate()?;
+    if args.print_config {
+        print!("{}", cfg.to_toml()?);
+        return Ok(());
+    }
+    let out = args.out.clone().unwrap_or_else(|| {
+        root.join("runs")
+            .join(if args.quick { "table-quick" } else { "table" })
+    });
+    if args.robustness {
+        println!(
+            "{}",
+            calico_robust::table::run_comparison(&cfg, &out, &mut Log { t0: Instant::now() })?
+        );
+        return Ok(());
+    }
+    println!(
+        "table folder {} ({} rows x {} fractions x {} seeds x {} tasks = {} cells, {} compute threads)",
+        out.display(),
+        cfg.rows.len(),
+        cfg.fractions.len(),
+        cfg.seeds.len(),
+        cfg.tasks.len(),
+        cfg.cells().len(),
+        calico_pretrain::compute_threads()
+    );
+    let t0 = Instant::now();
+    let mut log = Log { t0 };
+    let s = run_table(&cfg, &out, &mut log)
+        .with_context(|| format!("building the table in {}", out.display()))?;
+    let text = std::fs::read_to_string(out.join("table.md")).unwrap_or_default();
+    println!("\n{text}");
+    let (train_s, eval_s): (f64, f64) = s
+        .cells
+        .iter()
+        .fold((0.0, 0.0), |(a, b), c| (a + c.train_s, b + c.eval_s));
+    println!(
+        "worlds {:.1} s, pre-training {:.1} s, fine-tuning {:.1} s (cells: train {:.1} s, eval {:.1} s in all), total {:.1} s",
+        s.world_s, s.pretrain_s, s.finetune_s, train_s, eval_s, s.wall_s
+    );
+    println!("table: {}", out.join("table.md").display());
+    println!(
+        "plots: {} {}",
+        out.join("table.png").display(),
+        out.join("table_miou.png").display()
+    );
+    Ok(())
+}
