@@ -1,5 +1,6 @@
 //! nuScenes detection metrics equal to nuscenes-devkit 1.2.0 (mAP, the five TP errors, NDS) on results files in
-//! the official submission format, and BEV map segmentation IoU with BEVFusion's protocol.
+//! the official submission format, Waymo 3-D detection AP/APH (LEVEL_1/LEVEL_2) equal to the official
+//! `detection_metrics` op, and BEV map segmentation IoU with BEVFusion's protocol.
 //!
 //! # Overview
 //!
@@ -14,6 +15,8 @@
 //! - [`report()`]: the JSON object `cargo xtask eval` prints, with per-class and per-distance-band metrics.
 //! - [`segmentation`]: [`SegmentationMetric`] accumulates TP / FP / FN over a set at BEVFusion's thresholds
 //!   0.35..0.65 and gives per-class IoU, the per-class best and mIoU.
+//! - [`waymo`]: the Waymo Open Dataset 3-D detection metrics as the official C++ computes them
+//!   ([`waymo::evaluate_waymo`] → AP / APH at LEVEL_1 and LEVEL_2 per class, and their means).
 //!
 //! Key design decision: the metrics are a transliteration of the devkit's numerics, not a reinterpretation.
 //! The numpy pieces they rest on are reproduced operation for operation in [`numeric`]: `np.interp` and its rule
@@ -52,6 +55,7 @@ pub mod numeric;
 pub mod report;
 pub mod segmentation;
 pub mod submission;
+pub mod waymo;
 
 pub use boxes::{EvalBox, EvalSet, FilterCounts, SampleBoxes, load_eval_set};
 pub use detection::{
