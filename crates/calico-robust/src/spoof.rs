@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 
-/// How the attack is built and judged (spec §7.1; the numbers are this project's choices [I]).
+/// How the attack is built and judged (spec §7.1; the numbers are this project's choices, tagged `[I]` in the spec).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AttackConfig {
