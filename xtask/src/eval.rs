@@ -17,7 +17,10 @@
 //!
 //! `cargo xtask eval --run RUN` evaluates a fine-tune run folder instead (`cargo xtask finetune`): it predicts
 //! the run's evaluation split, writes `results_nusc.json` in the official format first (detection) and then
-//! `metrics.json`, and prints the same object (or, for map segmentation, IoU per class and mIoU).
+//! `metrics.json`, and prints the same object (or, for map segmentation, IoU per class and mIoU). A Waymo run
+//! (`cargo xtask finetune --dataset waymo`) writes `results_waymo.json` and prints the Waymo metrics of
+//! `calico_eval::waymo`: `{"vehicle": {"L1": {"AP", "APH", "num_ground_truth", "num_predictions"}, "L2": ...},
+//! "pedestrian": ..., "cyclist": ..., "mAP_L1", "mAPH_L1", "mAP_L2", "mAPH_L2", "num_frames"}`.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -39,8 +42,9 @@ pub struct Args {
     /// Results file in the official submission format.
     #[arg(long, required_unless_present = "run")]
     pub results: Option<PathBuf>,
-    /// A fine-tune run folder instead: predicts its evaluation split, writes `results_nusc.json` (detection) and
-    /// `metrics.json` into it, and prints the metrics (detection or map segmentation).
+    /// A fine-tune run folder instead: predicts its evaluation split, writes `results_nusc.json` (nuScenes
+    /// detection) or `results_waymo.json` (Waymo detection) and `metrics.json` into it, and prints the metrics
+    /// (nuScenes detection, map segmentation, or Waymo AP/APH at LEVEL_1 and LEVEL_2).
     #[arg(long, conflicts_with_all = ["root", "version", "split", "results"])]
     pub run: Option<PathBuf>,
 }

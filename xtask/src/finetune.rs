@@ -8,8 +8,14 @@
 //! `loss.png`, `checkpoints/`, then `results_nusc.json` (official submission format, detection) and
 //! `metrics.json` (the object `cargo xtask eval` prints, or the map IoUs and mIoU), `summary.json`.
 //!
-//! Settings, later ones winning: `--preset` (or `--config FILE`) with `--task` and `--modality`, then the flags,
-//! then every `--set key=value`. `--resume RUN` continues an interrupted run with its stored config.
+//! Settings, later ones winning: `--preset` (or `--config FILE`) with `--task` and `--modality`, then
+//! `--dataset`, then the flags, then every `--set key=value`. `--resume RUN` continues an interrupted run with
+//! its stored config.
+//!
+//! `--dataset waymo` fine-tunes a detector (vehicle, pedestrian, cyclist; no map segmentation) on Waymo
+//! segments: `--root DIR` holds `training/` and `validation/` sub-folders of `*.tfrecord` files (default
+//! `data/waymo-synthetic`, written from the synthetic world on first use), and the evaluation writes
+//! `results_waymo.json` and a `metrics.json` with AP / APH at LEVEL_1 and LEVEL_2.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -21,30 +27,42 @@ use calico_finetune::{
 use calico_models::config::Modality;
 use indicatif::{ProgressBar, ProgressStyle};
 
+use crate::info::DatasetKind;
+
 /// Scenes of the built-in synthetic world (as `cargo xtask pretrain` writes it).
 const SYNTHETIC_SCENES: usize = 6;
+
+/// Segments of the built-in synthetic Waymo world (4 in `training/`, 2 in `validation/`).
+const SYNTHETIC_WAYMO_SEGMENTS: usize = 6;
 
 /// Arguments of `cargo xtask finetune`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Task: det (3-D detection) or seg (BEV map segmentation).
-    #[arg(long, value_parser = parse_task, default_value = "det")]
-    task: Task,
-    /// Label fraction in (0, 1]: every round(1/F)-th scene of the training split.
-    #[arg(long, default_value_t = 1.0)]
-    fraction: f64,
-    /// A pre-training run folder, or `none` for random initialisation.
-    #[arg(long, default_value = "none")]
-    init: String,
-    /// Sensors: lidar, camera or fusion.
-    #[arg(long, value_parser = parse_modality, default_value = "lidar")]
-    modality: Modality,
+    /// Task: det (3-D detection) or seg (BEV map segmentation) [preset default: det; with --config: the
+    /// file's unless given].
+    #[arg(long, value_parser = parse_task)]
+    task: Option<Task>,
+    /// Label fraction in (0, 1]: every round(1/F)-th scene of the training split [preset default: 1; with
+    /// --config: the file's unless given].
+    #[arg(long)]
+    fraction: Option<f64>,
+    /// A pre-training run folder, or `none` for random initialisation [preset default: none; with --config:
+    /// the file's unless given].
+    #[arg(long)]
+    init: Option<String>,
+    /// Sensors: lidar, camera or fusion [preset default: lidar; with --config: the file's unless given].
+    #[arg(long, value_parser = parse_modality)]
+    modality: Option<Modality>,
     /// Preset: tiny (synthetic world, CPU) or nuscenes (BEVFusion's fine-tune defaults).
     #[arg(long, value_parser = parse_preset, default_value = "tiny")]
     preset: Preset,
     /// A full TOML config instead of the preset.
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Dataset format: nuscenes, or waymo (detection only; `--root` holds `training/` and `validation/`
+    /// folders of `*.tfrecord` segments, default data/waymo-synthetic).
+    #[arg(long, value_enum)]
+    dataset: Option<DatasetKind>,
     /// Epochs.
     #[arg(long)]
     epochs: Option<usize>,
@@ -91,15 +109,36 @@ fn parse_preset(s: &str) -> Result<Preset, String> {
 
 impl Args {
     fn config(&self, root: &Path) -> anyhow::Result<FinetuneConfig> {
+        // A config file keeps its own task, modality, fraction and init unless a flag names them.
         let mut cfg = match &self.config {
-            Some(p) => FinetuneConfig::load(p)?,
-            None => FinetuneConfig::preset(self.preset, self.task, self.modality)?,
+            Some(p) => {
+                let mut cfg = FinetuneConfig::load(p)?;
+                if self.task.is_some() || self.modality.is_some() {
+                    let (task, modality) = (
+                        self.task.unwrap_or(cfg.task),
+                        self.modality.unwrap_or(cfg.modality()),
+                    );
+                    cfg.set_task_modality(self.preset, task, modality)?;
+                }
+                cfg
+            }
+            None => FinetuneConfig::preset(
+                self.preset,
+                self.task.unwrap_or(Task::Detection),
+                self.modality.unwrap_or(Modality::Lidar),
+            )?,
         };
-        cfg.fraction = self.fraction;
-        cfg.init = match self.init.as_str() {
-            "none" => None,
-            p => Some(absolute(root, Path::new(p))),
-        };
+        if let Some(kind) = self.dataset {
+            cfg = cfg.for_dataset(kind.kind());
+        }
+        if let Some(f) = self.fraction {
+            cfg.fraction = f;
+        }
+        match self.init.as_deref() {
+            None => {}
+            Some("none") => cfg.init = None,
+            Some(p) => cfg.init = Some(absolute(root, Path::new(p))),
+        }
         if let Some(e) = self.epochs {
             cfg.train.epochs = e;
         }
@@ -150,7 +189,29 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             return Ok(());
         }
         let synthetic = root.join("data").join("synthetic");
-        if cfg.data.root == synthetic {
+        let waymo_synthetic = root.join(calico_finetune::SYNTHETIC_WAYMO_ROOT);
+        if cfg.data.format == calico_data::DatasetKind::Waymo && cfg.data.root == waymo_synthetic {
+            let wrote = calico_finetune::ensure_synthetic_waymo(
+                &waymo_synthetic,
+                SYNTHETIC_WAYMO_SEGMENTS,
+                0,
+                &|_| {},
+            )
+            .with_context(|| {
+                format!(
+                    "writing the synthetic Waymo world to {}",
+                    waymo_synthetic.display()
+                )
+            })?;
+            if wrote {
+                println!(
+                    "wrote the synthetic Waymo world ({SYNTHETIC_WAYMO_SEGMENTS} segments: training/, \
+                     validation/) to {}",
+                    waymo_synthetic.display()
+                );
+            }
+        }
+        if cfg.data.root == synthetic && cfg.data.format == calico_data::DatasetKind::NuScenes {
             let wrote = calico_pretrain::ensure_synthetic_world(
                 &synthetic,
                 &cfg.data.version,
@@ -171,8 +232,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .clone()
             .unwrap_or_else(|| root.join("runs").join(cfg.run_name()));
         println!(
-            "run folder {} (task {}, {:?}, fraction {}, init {}, seed {}, {} compute threads)",
+            "run folder {} ({}, task {}, {:?}, fraction {}, init {}, seed {}, {} compute threads)",
             run_dir.display(),
+            cfg.data.format.name(),
             cfg.task.name(),
             cfg.modality(),
             cfg.fraction,
@@ -211,6 +273,32 @@ fn report(s: &FinetuneSummary, wall_s: f64) {
             r.samples,
             s.run_dir.join("results_nusc.json").display()
         ),
+        Some(EvalOutcome::Waymo(r)) => {
+            println!(
+                "mAP L1 {:.4}  mAPH L1 {:.4}  mAP L2 {:.4}  mAPH L2 {:.4}  ({} frames; {})",
+                r.map_l1,
+                r.maph_l1,
+                r.map_l2,
+                r.maph_l2,
+                r.num_frames,
+                s.run_dir.join("results_waymo.json").display()
+            );
+            for class in calico_finetune::WAYMO_CLASSES {
+                if let Some(c) = r.class(class) {
+                    println!(
+                        "  {:<10} L1 AP {:.4} APH {:.4} ({} gt)  L2 AP {:.4} APH {:.4} ({} gt)  {} predictions",
+                        calico_eval::waymo::class_key(class),
+                        c.l1.ap,
+                        c.l1.aph,
+                        c.l1.num_ground_truth,
+                        c.l2.ap,
+                        c.l2.aph,
+                        c.l2.num_ground_truth,
+                        c.l1.num_predictions
+                    );
+                }
+            }
+        }
         Some(EvalOutcome::Segmentation(r)) => {
             let per: Vec<String> = r
                 .per_class
@@ -283,5 +371,46 @@ impl Observer for Bar {
             Some(b) => b.println(text),
             None => println!("{text}"),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: Args,
+    }
+
+    fn resolve(extra: &[&str], file: &Path) -> FinetuneConfig {
+        let mut argv = vec!["finetune", "--config", file.to_str().unwrap_or_default()];
+        argv.extend_from_slice(extra);
+        Cli::parse_from(argv).args.config(Path::new("/root")).unwrap()
+    }
+
+    #[test]
+    fn a_config_file_keeps_its_task_fraction_and_init_unless_a_flag_names_them() {
+        let dir = std::env::temp_dir().join(format!("calico-xtask-ft-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut cfg = FinetuneConfig::preset(Preset::Tiny, Task::Segmentation, Modality::Lidar).unwrap();
+        cfg.fraction = 0.05;
+        cfg.init = Some(PathBuf::from("/runs/pre"));
+        let file = dir.join("ft.toml");
+        std::fs::write(&file, cfg.to_toml().unwrap()).unwrap();
+        let kept = resolve(&[], &file);
+        assert_eq!(
+            (kept.task, kept.fraction, kept.init.clone()),
+            (Task::Segmentation, 0.05, cfg.init.clone())
+        );
+        let flagged = resolve(&["--fraction", "0.5", "--init", "none", "--task", "det"], &file);
+        assert_eq!(
+            (flagged.task, flagged.fraction, flagged.init),
+            (Task::Detection, 0.5, None)
+        );
+        assert!(flagged.model.heads.object.is_some() && flagged.model.heads.map.is_none());
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -1,47 +1,19 @@
 //! Opt-in parity test against nuscenes-devkit 1.2.0 (`CALICO_PYTHON_TESTS=1`).
 //!
-//! Creates its own virtualenv under `target/py/devkit` on first run (`pip install nuscenes-devkit==1.2.0`),
+//! Uses calico-testkit's virtualenv `target/py/devkit` (`nuscenes-devkit==1.2.0`, created on first run),
 //! writes a fixture dataset with multi-sweep chains, tracked boxes and a map expansion, dumps what calico-data
 //! reads, and runs `tests/python/devkit_parity.py`, which checks that the devkit opens the dataset, that its
 //! `from_file_multisweep` cloud and LiDAR-frame boxes equal ours to 1e-4, and that its BEV map masks (with the
 //! Shapely-2 divider fix) match our rasterisation with IoU >= 0.99 per class.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 use calico_data::nuscenes::NuScenes;
 use calico_data::nuscenes::fixture::{FixtureSpec, write_fixture};
 use calico_geometry::BevGrid;
-
-fn workspace_target() -> PathBuf {
-    std::env::var_os("CARGO_TARGET_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target"))
-}
-
-fn devkit_python() -> PathBuf {
-    let venv = workspace_target().join("py/devkit");
-    let python = venv.join("bin/python");
-    let marker = venv.join(".nuscenes-devkit-1.2.0");
-    if !marker.exists() {
-        let ok = Command::new("python3")
-            .arg("-m")
-            .arg("venv")
-            .arg(&venv)
-            .status()
-            .unwrap()
-            .success();
-        assert!(ok, "python3 -m venv {} failed", venv.display());
-        let ok = Command::new(&python)
-            .args(["-m", "pip", "install", "--quiet", "nuscenes-devkit==1.2.0"])
-            .status()
-            .unwrap()
-            .success();
-        assert!(ok, "pip install nuscenes-devkit==1.2.0 failed");
-        std::fs::write(&marker, b"").unwrap();
-    }
-    python
-}
+use calico_testkit::envs::NUSCENES_DEVKIT;
+use calico_testkit::python_tests_enabled;
 
 fn dump_ours(nusc: &NuScenes, out: &Path) {
     std::fs::create_dir_all(out).unwrap();
@@ -118,11 +90,10 @@ fn devkit_agrees_on_an_external_dataset() {
         eprintln!("skipped: set CALICO_PARITY_ROOT and CALICO_PARITY_VERSION to check an external dataset");
         return;
     };
-    if std::env::var("CALICO_PYTHON_TESTS").as_deref() != Ok("1") {
-        eprintln!("skipped: set CALICO_PYTHON_TESTS=1 to run the nuscenes-devkit parity test");
+    if !python_tests_enabled("run the nuscenes-devkit parity test") {
         return;
     }
-    let python = devkit_python();
+    let python = NUSCENES_DEVKIT.python().unwrap();
     let nusc = NuScenes::open(&root, &version).unwrap();
     let ours = tempfile::tempdir().unwrap();
     dump_ours(&nusc, ours.path());
@@ -142,11 +113,10 @@ fn devkit_agrees_on_an_external_dataset() {
 
 #[test]
 fn devkit_agrees_with_calico_reader() {
-    if std::env::var("CALICO_PYTHON_TESTS").as_deref() != Ok("1") {
-        eprintln!("skipped: set CALICO_PYTHON_TESTS=1 to run the nuscenes-devkit parity test");
+    if !python_tests_enabled("run the nuscenes-devkit parity test") {
         return;
     }
-    let python = devkit_python();
+    let python = NUSCENES_DEVKIT.python().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let spec = FixtureSpec {
         scenes: 3,

@@ -3,69 +3,18 @@
 //! points equal to a numpy port of the official `convert_range_image_to_point_cloud` within 1e-4 m, and boxes,
 //! calibrations and camera poses equal.
 //!
-//! On first run it creates its own virtualenv under `target/py/waymo` (protobuf, numpy, crc32c, pillow, and the
-//! wheel's pure-Python modules unzipped there; nothing is committed).
+//! It uses calico-testkit's virtualenv `target/py/waymo` (`WAYMO_PROTOS`: protobuf, numpy, crc32c, pillow, and the
+//! wheel's pure-Python modules unzipped there; created on first run, nothing is committed).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use calico_data::SceneDataset;
 use calico_data::waymo::{DifficultyLevel, LaserName, WaymoDataset, waymo_info};
+use calico_testkit::envs::WAYMO_PROTOS;
+use calico_testkit::{python_tests_enabled, run};
 use nalgebra::{Matrix3, Matrix4};
 use serde_json::Value;
-
-const WHEEL: &str = "waymo-open-dataset-tf-2-12-0==1.6.7";
-
-fn enabled() -> bool {
-    std::env::var("CALICO_PYTHON_TESTS").is_ok_and(|v| v == "1")
-}
-
-fn run(cmd: &mut Command) {
-    let out = cmd.output().unwrap_or_else(|e| panic!("cannot run {cmd:?}: {e}"));
-    assert!(
-        out.status.success(),
-        "{cmd:?} failed:\n{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-}
-
-/// Creates `target/py/waymo` once; returns (python, PYTHONPATH holding the unzipped wheel).
-pub fn venv() -> (PathBuf, PathBuf) {
-    let target = Path::new(env!("CARGO_TARGET_TMPDIR"))
-        .parent()
-        .unwrap()
-        .to_path_buf();
-    let dir = target.join("py").join("waymo");
-    let python = dir.join("bin").join("python");
-    let site = dir.join("wheel-unzipped");
-    let marker = dir.join(".calico-ready");
-    if !marker.exists() {
-        std::fs::create_dir_all(&dir).unwrap();
-        if !python.exists() {
-            run(Command::new("python3").args(["-m", "venv"]).arg(&dir));
-        }
-        run(Command::new(&python).args([
-            "-m", "pip", "install", "-q", "protobuf", "numpy", "crc32c", "pillow",
-        ]));
-        let wheels = dir.join("wheel");
-        run(Command::new(&python)
-            .args(["-m", "pip", "download", "-q", "--no-deps", "-d"])
-            .arg(&wheels)
-            .arg(WHEEL));
-        let wheel = std::fs::read_dir(&wheels)
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .find(|p| p.extension().is_some_and(|e| e == "whl"))
-            .expect("downloaded wheel");
-        run(Command::new(&python)
-            .args(["-m", "zipfile", "-e"])
-            .arg(&wheel)
-            .arg(&site));
-        std::fs::write(&marker, WHEEL).unwrap();
-    }
-    (python, site)
-}
 
 fn script() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/waymo_write_frames.py")
@@ -94,11 +43,11 @@ fn read_points(path: &Path) -> Vec<[f64; 9]> {
 
 #[test]
 fn official_protos_read_back_with_official_points() {
-    if !enabled() {
-        eprintln!("skipped: set CALICO_PYTHON_TESTS=1 to run the Waymo proto oracle test");
+    if !python_tests_enabled("run the Waymo proto oracle test") {
         return;
     }
-    let (python, site) = venv();
+    let python = WAYMO_PROTOS.python().unwrap();
+    let site = WAYMO_PROTOS.unzipped_dir();
     let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("waymo_python_oracle");
     let _ = std::fs::remove_dir_all(&out);
     std::fs::create_dir_all(&out).unwrap();
@@ -106,7 +55,8 @@ fn official_protos_read_back_with_official_points() {
         .arg(script())
         .arg(&out)
         .args(["--frames", "3", "--seed", "11"])
-        .env("PYTHONPATH", &site));
+        .env("PYTHONPATH", &site))
+    .unwrap();
     let expected: Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("expected.json")).unwrap()).unwrap();
     let frames = expected["frames"].as_array().unwrap();

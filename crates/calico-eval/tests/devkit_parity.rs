@@ -1,6 +1,6 @@
 //! Opt-in parity with nuscenes-devkit 1.2.0 (`CALICO_PYTHON_TESTS=1`).
 //!
-//! Creates its own virtualenv under `target/py/devkit-eval` on first run (`pip install nuscenes-devkit==1.2.0`),
+//! Uses calico-testkit's virtualenv `target/py/devkit` (`nuscenes-devkit==1.2.0`, created on first run),
 //! writes a seeded world (tables with calico-data's `Tables::write_dir`, predictions with
 //! [`calico_eval::write_results`]) full of edge cases: empty classes (trailer, construction vehicle: GT none,
 //! a few false positives), scores on a 0.05 / 0.1 grid (many ties), boxes exactly at the class ranges (50, 40,
@@ -15,7 +15,7 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::time::Instant;
 
@@ -23,50 +23,18 @@ use calico_data::DetectionClass;
 use calico_data::nuscenes::{NuScenes, Split};
 use calico_eval::detection::TpMetric;
 use calico_eval::{evaluate, evaluate_results_file, load_eval_set, read_results, write_results};
+use calico_testkit::envs::NUSCENES_DEVKIT;
+use calico_testkit::python_tests_enabled;
 use common::{WorldSpec, write_world};
 use serde_json::Value;
 
 fn enabled() -> bool {
-    if std::env::var("CALICO_PYTHON_TESTS").as_deref() == Ok("1") {
-        return true;
-    }
-    eprintln!("skipped: set CALICO_PYTHON_TESTS=1 to run the nuscenes-devkit DetectionEval parity test");
-    false
-}
-
-fn workspace_target() -> PathBuf {
-    std::env::var_os("CARGO_TARGET_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target"))
-}
-
-fn devkit_python() -> PathBuf {
-    let venv = workspace_target().join("py/devkit-eval");
-    let python = venv.join("bin/python");
-    let marker = venv.join(".nuscenes-devkit-1.2.0");
-    if !marker.exists() {
-        let ok = Command::new("python3")
-            .arg("-m")
-            .arg("venv")
-            .arg(&venv)
-            .status()
-            .unwrap()
-            .success();
-        assert!(ok, "python3 -m venv {} failed", venv.display());
-        let ok = Command::new(&python)
-            .args(["-m", "pip", "install", "--quiet", "nuscenes-devkit==1.2.0"])
-            .status()
-            .unwrap()
-            .success();
-        assert!(ok, "pip install nuscenes-devkit==1.2.0 failed");
-        std::fs::write(&marker, b"").unwrap();
-    }
-    python
+    python_tests_enabled("run the nuscenes-devkit DetectionEval parity test")
 }
 
 fn run_devkit(root: &Path, version: &str, split: &str, results: &Path) -> Value {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/devkit_eval.py");
-    let out = Command::new(devkit_python())
+    let out = Command::new(NUSCENES_DEVKIT.python().unwrap())
         .arg(&script)
         .arg(root)
         .arg(version)

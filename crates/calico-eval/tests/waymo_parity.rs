@@ -3,61 +3,21 @@
 
 mod waymo_common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 use calico_data::WaymoClass;
 use calico_eval::waymo::{WaymoFrameKey, WaymoGroundTruth, WaymoLevel, WaymoPrediction, WaymoReport};
 use calico_geometry::Box3d;
+use calico_testkit::envs::WAYMO_METRICS;
+use calico_testkit::python_tests_enabled;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::{Value, json};
 use waymo_common::*;
 
 fn enabled() -> bool {
-    if std::env::var("CALICO_PYTHON_TESTS").as_deref() == Ok("1") {
-        return true;
-    }
-    eprintln!("skipped: set CALICO_PYTHON_TESTS=1 to run the Waymo detection_metrics op parity test");
-    false
-}
-
-fn workspace_target() -> PathBuf {
-    std::env::var_os("CARGO_TARGET_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target"))
-}
-
-/// A venv with tensorflow-cpu 2.13.0 (the TF the wheel's op library was built against; it installs on
-/// Python 3.11) and the waymo-open-dataset 1.6.7 wheel without its pinned dependencies.
-fn waymo_python() -> PathBuf {
-    let venv = workspace_target().join("py/waymo-metrics");
-    let python = venv.join("bin/python");
-    let marker = venv.join(".tf-2.13.0-wod-1.6.7");
-    if !marker.exists() {
-        let run = |cmd: &mut Command, what: &str| assert!(cmd.status().unwrap().success(), "{what} failed");
-        run(
-            Command::new("python3").args(["-m", "venv"]).arg(&venv),
-            "python3 -m venv",
-        );
-        run(
-            Command::new(&python).args(["-m", "pip", "install", "--quiet", "tensorflow-cpu==2.13.0"]),
-            "pip install tensorflow-cpu==2.13.0",
-        );
-        run(
-            Command::new(&python).args([
-                "-m",
-                "pip",
-                "install",
-                "--quiet",
-                "--no-deps",
-                "waymo-open-dataset-tf-2-12-0==1.6.7",
-            ]),
-            "pip install --no-deps waymo-open-dataset-tf-2-12-0==1.6.7",
-        );
-        std::fs::write(&marker, b"").unwrap();
-    }
-    python
+    python_tests_enabled("run the Waymo detection_metrics op parity test")
 }
 
 fn box_json(b: &Box3d) -> Value {
@@ -203,7 +163,7 @@ fn metrics_equal_the_official_op_on_random_cases() {
     let payload: Vec<Value> = cases.iter().map(|(g, p)| case_json(g, p)).collect();
     std::fs::write(&input, serde_json::to_vec(&payload).unwrap()).unwrap();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/waymo_metrics_oracle.py");
-    let out = Command::new(waymo_python())
+    let out = Command::new(WAYMO_METRICS.python().unwrap())
         .arg(&script)
         .arg(&input)
         .output()

@@ -8,6 +8,7 @@
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
+use calico_data::DatasetKind;
 use calico_geometry::BevAugmentationConfig;
 use calico_geometry::camera::{ImageAugMode, ImageAugmentationConfig};
 use calico_models::config::{BevFusionConfig, DetectionHead, Modality, NUSCENES_CLASSES};
@@ -100,15 +101,21 @@ impl FromStr for Preset {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FinetuneDataConfig {
+    /// The on-disk format (`"nuscenes"`, the default when absent, or `"waymo"`: `*.tfrecord` segments, boxes
+    /// and points in the vehicle frame, detection only).
+    #[serde(default)]
+    pub format: DatasetKind,
     /// Dataset root of the training split.
     pub root: PathBuf,
-    /// Table folder name (`v1.0-trainval`, ...).
+    /// Table folder name (`v1.0-trainval`, ...); unused for Waymo.
     pub version: String,
-    /// The split the label fraction is taken from (`train`, or `synth_train` on the synthetic world).
+    /// The split the label fraction is taken from (`train`, or `synth_train` on the synthetic world; Waymo: a
+    /// sub-folder of the root such as `training`, or `""` for the root itself).
     pub train_split: String,
     /// Dataset root of the evaluation split (default: `root`).
     pub eval_root: Option<PathBuf>,
-    /// The evaluation split (`val`, `synth_val`); evaluated whole, as the devkit requires.
+    /// The evaluation split (`val`, `synth_val`; Waymo: a sub-folder such as `validation`, or `""`); evaluated
+    /// whole, as the devkit requires.
     pub eval_split: String,
     /// LiDAR sweeps aggregated per keyframe, keyframe included (BEVFusion: 10).
     pub sweeps: usize,
@@ -147,6 +154,14 @@ pub struct TrainConfig {
     pub max_steps: Option<u64>,
     /// Write `checkpoints/last.safetensors` every this many steps (and at the end).
     pub checkpoint_every_steps: u64,
+    /// Precise-BN recalibration after the last step: this many training batches (the batches of steps
+    /// `total, total + 1, ..`: fresh orders and augmentations) are forwarded in training mode and every
+    /// BatchNorm's running statistics become the average of their batch statistics under the final weights
+    /// (0 = keep the running averages). Short schedules need it: BEVFusion's BN momentum 0.01 leaves 82 % of
+    /// the statistics at their initial values after 20 steps, so the evaluation-mode network would not be the
+    /// trained one.
+    #[serde(default)]
+    pub precise_bn_batches: usize,
 }
 
 /// How the finished run is evaluated.
@@ -238,6 +253,31 @@ pub fn set_task_heads(cfg: &mut BevFusionConfig, task: Task, map_grid: OutGrid) 
     }
 }
 
+/// The pillar z range of Waymo's vehicle frame (ground at z = 0), as `calico_pretrain`'s Waymo config uses.
+pub const WAYMO_Z_RANGE_M: [f32; 2] = [-2.0, 4.0];
+
+/// The number of classes the detection head predicts (TransFusion: `num_classes`; CenterPoint: one past the
+/// largest class index of its task groups); `None` without a detection head.
+pub fn head_num_classes(cfg: &BevFusionConfig) -> Option<usize> {
+    match cfg.heads.object.as_ref()? {
+        DetectionHead::TransFusion(t) => Some(t.num_classes),
+        DetectionHead::CenterPoint(c) => Some(c.tasks.iter().flatten().max().map_or(0, |m| m + 1)),
+    }
+}
+
+/// Makes the detection head predict `n` classes (TransFusion: `num_classes`; CenterPoint: one task group per
+/// class unless its groups already cover exactly `0..n`). A model without a detection head is left alone.
+pub fn set_num_classes(cfg: &mut BevFusionConfig, n: usize) {
+    if head_num_classes(cfg) == Some(n) {
+        return;
+    }
+    match cfg.heads.object.as_mut() {
+        Some(DetectionHead::TransFusion(t)) => t.num_classes = n,
+        Some(DetectionHead::CenterPoint(c)) => c.tasks = (0..n).map(|i| vec![i]).collect(),
+        None => {}
+    }
+}
+
 fn head_in_channels(cfg: &BevFusionConfig) -> usize {
     if let Some(d) = &cfg.decoder {
         return d.neck.total_out_channels();
@@ -263,7 +303,8 @@ impl FinetuneConfig {
 
     /// CPU-sized, the default: LiDAR-only detection on the synthetic world in `data/synthetic` (keyframe sweep,
     /// `synth_train` / `synth_val`), the tiny model, AdamW lr 2e-3 wd 0.01 clip 35, cosine with a 10-step
-    /// warm-up, batch 2, 20 epochs (at least 60 steps), BEVFusion's fine-tune augmentation.
+    /// warm-up, batch 2, 20 epochs (at least 60 steps), BEVFusion's fine-tune augmentation, precise BN on 16
+    /// training batches after the last step.
     pub fn tiny() -> Self {
         let image_train = ImageAugmentationConfig {
             final_size_wh_px: [176, 64],
@@ -287,6 +328,7 @@ impl FinetuneConfig {
             init: None,
             device: DeviceSpec::Cpu,
             data: FinetuneDataConfig {
+                format: DatasetKind::NuScenes,
                 root: PathBuf::from("data/synthetic"),
                 version: "v1.0-trainval".into(),
                 train_split: "synth_train".into(),
@@ -317,6 +359,7 @@ impl FinetuneConfig {
                 min_steps: 60,
                 max_steps: None,
                 checkpoint_every_steps: 20,
+                precise_bn_batches: 16,
             },
             eval: EvalConfig {
                 batch_size: 2,
@@ -357,6 +400,7 @@ impl FinetuneConfig {
                 min_steps: 0,
                 max_steps: None,
                 checkpoint_every_steps: 500,
+                precise_bn_batches: 0,
             },
             eval: EvalConfig {
                 batch_size: 4,
@@ -390,7 +434,41 @@ impl FinetuneConfig {
                 m
             }
         };
+        self.apply_dataset_to_model();
         Ok(())
+    }
+
+    /// The config adapted to a dataset format, as [`calico_pretrain::PretrainConfig::for_dataset`] adapts a
+    /// pre-training config: `data.format`; for Waymo also the detection classes of
+    /// [`crate::WAYMO_CLASSES`] (vehicle, pedestrian, cyclist), the pillar z range `[-2, 4]` m of the vehicle
+    /// frame (so a `cargo xtask pretrain --dataset waymo` run's LiDAR encoder loads), the splits `training` /
+    /// `validation` (sub-folders of the root) and, for a preset's default root, `data/waymo-synthetic`
+    /// (`data/synthetic`) or `data/waymo` (`data/nuscenes`). nuScenes changes nothing but `data.format`.
+    pub fn for_dataset(&self, kind: DatasetKind) -> Self {
+        let mut cfg = self.clone();
+        cfg.data.format = kind;
+        if kind == DatasetKind::Waymo {
+            if cfg.data.root == Path::new("data/synthetic") {
+                cfg.data.root = PathBuf::from(crate::waymo::SYNTHETIC_WAYMO_ROOT);
+            } else if cfg.data.root == Path::new("data/nuscenes") {
+                cfg.data.root = PathBuf::from("data/waymo");
+            }
+            cfg.data.train_split = "training".into();
+            cfg.data.eval_split = "validation".into();
+        }
+        cfg.apply_dataset_to_model();
+        cfg
+    }
+
+    /// Sets the detection head's classes to the dataset's class set and, for Waymo, the pillar z range of the
+    /// vehicle frame (a no-op for nuScenes presets).
+    fn apply_dataset_to_model(&mut self) {
+        set_num_classes(&mut self.model, crate::waymo::num_classes(self.data.format));
+        if self.data.format == DatasetKind::Waymo
+            && let Some(l) = self.model.lidar.as_mut()
+        {
+            l.voxelize.z_range_m = WAYMO_Z_RANGE_M;
+        }
     }
 
     /// The model's modality.
@@ -428,50 +506,24 @@ impl FinetuneConfig {
 
     /// Parses a TOML document (`origin` names it in errors); unknown keys are refused.
     pub fn from_toml_str(text: &str, origin: &Path) -> Result<Self> {
-        let cfg: Self = toml::from_str(text).map_err(|e| Error::Config {
-            path: origin.to_path_buf(),
-            reason: e.to_string(),
-        })?;
-        cfg.validate()?;
-        Ok(cfg)
+        calico_train::config::from_toml_str(text, origin, Self::validate)
     }
 
     /// Reads a TOML file.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(crate::error::io_err("read", path))?;
-        Self::from_toml_str(&text, path)
+        calico_train::config::load(path, Self::validate)
     }
 
     /// The config as a TOML document.
     pub fn to_toml(&self) -> Result<String> {
-        toml::to_string_pretty(self).map_err(|e| Error::Config {
-            path: PathBuf::from("<memory>"),
-            reason: e.to_string(),
-        })
+        Ok(calico_train::config::to_toml(self)?)
     }
 
     /// Applies `key=value` overrides with dotted keys (`train.epochs=3`, `data.root="/data/nuscenes"`,
     /// `fraction=0.05`). Values are TOML; a value that does not parse as TOML is taken as a string. The result
     /// is re-checked strictly, so an unknown key fails.
     pub fn with_overrides<S: AsRef<str>>(&self, overrides: &[S]) -> Result<Self> {
-        let mut table = toml::Table::try_from(self).map_err(|e| Error::Config {
-            path: PathBuf::from("<memory>"),
-            reason: e.to_string(),
-        })?;
-        for raw in overrides {
-            let raw = raw.as_ref();
-            let (key, value) = raw.split_once('=').ok_or_else(|| Error::Override {
-                key: raw.into(),
-                reason: "expected key=value".into(),
-            })?;
-            set_dotted(&mut table, key.trim(), parse_value(value.trim()))?;
-        }
-        let cfg: Self = table.try_into().map_err(|e: toml::de::Error| Error::Config {
-            path: PathBuf::from("<overrides>"),
-            reason: e.to_string(),
-        })?;
-        cfg.validate()?;
-        Ok(cfg)
+        calico_train::config::with_overrides(self, overrides, Self::validate)
     }
 
     /// Checks the ranges the sub-configs do not check themselves.
@@ -488,6 +540,22 @@ impl FinetuneConfig {
             return bad(
                 "train.epochs, train.batch_size, train.checkpoint_every_steps, eval.batch_size must be >= 1",
             );
+        }
+        if self.data.format == DatasetKind::Waymo && self.task == Task::Segmentation {
+            return bad(
+                "task seg is not available for data.format waymo: the Waymo Open Dataset has no map to \
+                 rasterise a BEV map target from (use --task det)",
+            );
+        }
+        let classes = crate::waymo::num_classes(self.data.format);
+        if let Some(n) = head_num_classes(&self.model)
+            && n != classes
+        {
+            return Err(Error::InvalidArgument(format!(
+                "the detection head predicts {n} classes but data.format {} has {classes} ({})",
+                self.data.format.name(),
+                crate::waymo::class_names(self.data.format).join(", ")
+            )));
         }
         match self.task {
             Task::Detection if self.model.heads.object.is_none() => {
@@ -514,52 +582,6 @@ impl FinetuneConfig {
         self.model.validate()?;
         Ok(())
     }
-}
-
-/// A TOML value from override text; text that is not TOML is a string.
-fn parse_value(raw: &str) -> toml::Value {
-    match format!("v = {raw}").parse::<toml::Table>() {
-        Ok(mut t) => t
-            .remove("v")
-            .unwrap_or_else(|| toml::Value::String(raw.to_string())),
-        Err(_) => toml::Value::String(raw.to_string()),
-    }
-}
-
-/// Sets `a.b.c = value` in `table`; every parent must already be a table.
-fn set_dotted(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()> {
-    let parts: Vec<&str> = key.split('.').collect();
-    if parts.iter().any(|p| p.is_empty()) {
-        return Err(Error::Override {
-            key: key.into(),
-            reason: "empty key segment".into(),
-        });
-    }
-    let (leaf, parents) = parts.split_last().ok_or_else(|| Error::Override {
-        key: key.into(),
-        reason: "empty key".into(),
-    })?;
-    let mut cur = table;
-    for (i, p) in parents.iter().enumerate() {
-        let at = parts[..=i].join(".");
-        cur = match cur.get_mut(*p) {
-            Some(toml::Value::Table(t)) => t,
-            Some(_) => {
-                return Err(Error::Override {
-                    key: key.into(),
-                    reason: format!("`{at}` is not a table"),
-                });
-            }
-            None => {
-                return Err(Error::Override {
-                    key: key.into(),
-                    reason: format!("unknown key `{at}`"),
-                });
-            }
-        };
-    }
-    cur.insert((*leaf).to_string(), value);
-    Ok(())
 }
 
 #[cfg(test)]

@@ -9,8 +9,8 @@
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
-use calico_data::nuscenes::{NuScenes, NuScenesSplit, Split};
-use calico_data::{ClassLabel, LoadOptions, Sample, SceneDataset};
+use calico_data::nuscenes::{NuScenes, NuScenesSplit};
+use calico_data::{AnyDataset, ClassLabel, DatasetKind, DatasetSpec, LoadOptions, Sample, SceneDataset};
 use calico_geometry::camera::ImageAugmentationConfig;
 use calico_geometry::{BevAugmentation, BevGrid};
 use calico_models::camera::{CameraGeometry, CameraView, SampleGeometry};
@@ -27,11 +27,95 @@ use rayon::prelude::*;
 use crate::config::{FinetuneConfig, Task};
 use crate::error::{Error, Result};
 
-/// The labelled keyframes of a run: every `round(1/fraction)`-th scene of the training split.
+/// The labelled keyframes of a run: every `round(1/fraction)`-th scene (nuScenes) or segment (Waymo) of the
+/// training split, opened through [`calico_data::open_dataset`].
+///
+/// `S` is the keyframe source: [`AnyDataset`] (either format; what [`crate::run`] trains on, from
+/// [`FinetuneData::open_any`]) or a nuScenes [`NuScenesSplit`] ([`FinetuneData::open`], with
+/// [`FinetuneData::split`] for the scene tables).
 #[derive(Debug)]
-pub struct FinetuneData {
-    split: NuScenesSplit,
+pub struct FinetuneData<S = AnyDataset> {
+    split: S,
     cache: Option<Mutex<HashMap<usize, Arc<Sample>>>>,
+}
+
+/// A source of labelled keyframes for [`FinetuneData`]: a [`SceneDataset`] that names its sequences and, for
+/// nuScenes, rasterises map targets.
+pub trait LabelSource: SceneDataset + std::fmt::Debug {
+    /// The format.
+    fn format(&self) -> DatasetKind;
+    /// The names of its sequences (nuScenes scenes, Waymo segment contexts), in dataset order.
+    fn sequence_names(&self) -> Vec<String>;
+    /// The BEVFusion map target of keyframe `index` (see [`map_target`]); refused for Waymo, which has no map.
+    fn map_target_of(
+        &self,
+        index: usize,
+        sample: &Sample,
+        aug: &BevAugmentation,
+        grid: &OutGrid,
+    ) -> Result<Vec<u8>>;
+}
+
+impl LabelSource for NuScenesSplit {
+    fn format(&self) -> DatasetKind {
+        DatasetKind::NuScenes
+    }
+
+    fn sequence_names(&self) -> Vec<String> {
+        let t = self.nuscenes().tables();
+        self.scenes().iter().map(|&s| t.scene[s].name.clone()).collect()
+    }
+
+    fn map_target_of(
+        &self,
+        index: usize,
+        sample: &Sample,
+        aug: &BevAugmentation,
+        grid: &OutGrid,
+    ) -> Result<Vec<u8>> {
+        let s = *self.sample_indices().get(index).ok_or_else(|| {
+            Error::InvalidArgument(format!("keyframe {index} of a split of {} keyframes", self.len()))
+        })?;
+        map_target(self.nuscenes(), s, sample, aug, grid)
+    }
+}
+
+impl LabelSource for AnyDataset {
+    fn format(&self) -> DatasetKind {
+        self.kind()
+    }
+
+    fn sequence_names(&self) -> Vec<String> {
+        match self {
+            AnyDataset::NuScenes(split) => split.sequence_names(),
+            AnyDataset::Waymo(ds) => ds.segment_files().map(segment_name).collect(),
+        }
+    }
+
+    fn map_target_of(
+        &self,
+        index: usize,
+        sample: &Sample,
+        aug: &BevAugmentation,
+        grid: &OutGrid,
+    ) -> Result<Vec<u8>> {
+        match self {
+            AnyDataset::NuScenes(split) => split.map_target_of(index, sample, aug, grid),
+            AnyDataset::Waymo(_) => Err(Error::InvalidArgument(
+                "the Waymo Open Dataset has no map, so there is no BEV map target".into(),
+            )),
+        }
+    }
+}
+
+/// The context name of a Waymo segment file (`segment-<context>_with_camera_labels.tfrecord`), else its stem.
+fn segment_name(path: &std::path::Path) -> String {
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let s = stem.strip_prefix("segment-").unwrap_or(&stem);
+    s.strip_suffix("_with_camera_labels").unwrap_or(s).to_string()
 }
 
 /// The load options of a model: the config's sweeps and close-point radius, images when it has a camera.
@@ -43,15 +127,58 @@ pub fn load_options(cfg: &FinetuneConfig) -> LoadOptions {
     }
 }
 
-impl FinetuneData {
-    /// Opens the training split of `cfg` and takes its label fraction.
+/// The [`DatasetSpec`] of split `split` of `root` in `cfg`'s format (a Waymo split `""` is the root itself).
+pub fn dataset_spec(cfg: &FinetuneConfig, root: &std::path::Path, split: &str) -> DatasetSpec {
+    let split = match cfg.data.format {
+        DatasetKind::Waymo if split.is_empty() => None,
+        _ => Some(split.to_string()),
+    };
+    DatasetSpec {
+        kind: cfg.data.format,
+        root: root.to_path_buf(),
+        version: cfg.data.version.clone(),
+        split,
+        load: load_options(cfg),
+    }
+}
+
+impl FinetuneData<AnyDataset> {
+    /// Opens the training split of `cfg` in its `data.format` and takes its label fraction (whole scenes or
+    /// segments).
+    pub fn open_any(cfg: &FinetuneConfig) -> Result<Self> {
+        let spec = dataset_spec(cfg, &cfg.data.root, &cfg.data.train_split);
+        let split = calico_data::open_dataset(&spec)?.label_fraction(cfg.fraction)?;
+        Self::new(split, cfg)
+    }
+}
+
+impl FinetuneData<NuScenesSplit> {
+    /// Opens the training split of a nuScenes `cfg` and takes its label fraction (as [`FinetuneData::open_any`];
+    /// a Waymo config is refused).
     pub fn open(cfg: &FinetuneConfig) -> Result<Self> {
-        let nusc = Arc::new(NuScenes::open(&cfg.data.root, &cfg.data.version)?);
-        let split = NuScenesSplit::new(nusc, &Split::parse(&cfg.data.train_split), load_options(cfg))?
-            .label_fraction(cfg.fraction)?;
+        match FinetuneData::open_any(cfg)? {
+            FinetuneData {
+                split: AnyDataset::NuScenes(split),
+                cache,
+            } => Ok(Self { split, cache }),
+            FinetuneData { .. } => Err(Error::InvalidArgument(format!(
+                "FinetuneData::open opens nuScenes splits; data.format is {} (use FinetuneData::open_any)",
+                cfg.data.format.name()
+            ))),
+        }
+    }
+
+    /// The fraction's split (its scenes, keyframes and dataset).
+    pub fn split(&self) -> &NuScenesSplit {
+        &self.split
+    }
+}
+
+impl<S: LabelSource> FinetuneData<S> {
+    fn new(split: S, cfg: &FinetuneConfig) -> Result<Self> {
         if split.is_empty() {
             return Err(Error::InvalidArgument(format!(
-                "split {} of {} has no keyframes at fraction {}",
+                "split {:?} of {} has no keyframes at fraction {}",
                 cfg.data.train_split,
                 cfg.data.root.display(),
                 cfg.fraction
@@ -73,19 +200,19 @@ impl FinetuneData {
         self.split.is_empty()
     }
 
-    /// The fraction's split (its scenes, keyframes and dataset).
-    pub fn split(&self) -> &NuScenesSplit {
+    /// The keyframe source of the fraction.
+    pub fn source(&self) -> &S {
         &self.split
     }
 
-    /// The scene names of the fraction, in dataset order.
+    /// The format of the data.
+    pub fn format(&self) -> DatasetKind {
+        self.split.format()
+    }
+
+    /// The scene (nuScenes) or segment (Waymo) names of the fraction, in dataset order.
     pub fn scene_names(&self) -> Vec<String> {
-        let t = self.split.nuscenes().tables();
-        self.split
-            .scenes()
-            .iter()
-            .map(|&s| t.scene[s].name.clone())
-            .collect()
+        self.split.sequence_names()
     }
 
     /// Keyframe `index` of the fraction (from the in-memory cache when enabled).
@@ -139,7 +266,7 @@ pub struct TrainBatch {
     pub keyframes: Vec<usize>,
     /// Model inputs.
     pub input: InputBatch,
-    /// Ground-truth boxes per sample (detection), augmented, labels in [`NUSCENES_CLASSES`] order.
+    /// Ground-truth boxes per sample (detection), augmented, labels as [`class_index`] numbers them.
     pub boxes: Vec<Vec<GtBox>>,
     /// Map masks `(b, 6, nx, ny)` row-major as 0/1 floats (segmentation), augmented.
     pub map: Option<Vec<f32>>,
@@ -184,7 +311,11 @@ pub fn batch_rng(seed: u64, epoch: u64, index: u64) -> ChaCha8Rng {
 }
 
 /// Builds the batch of optimizer step `step` (a pure function of the config, the data and `step`).
-pub fn build_batch(data: &FinetuneData, cfg: &FinetuneConfig, step: u64) -> Result<TrainBatch> {
+pub fn build_batch<S: LabelSource>(
+    data: &FinetuneData<S>,
+    cfg: &FinetuneConfig,
+    step: u64,
+) -> Result<TrainBatch> {
     let b = cfg.train.batch_size;
     let per_epoch = steps_per_epoch(data.len(), b)?;
     let (epoch, index) = (step / per_epoch, step % per_epoch);
@@ -235,7 +366,12 @@ struct TrainItem {
     images: Option<SampleImages>,
 }
 
-fn train_item(data: &FinetuneData, cfg: &FinetuneConfig, index: usize, seed: u64) -> Result<TrainItem> {
+fn train_item<S: LabelSource>(
+    data: &FinetuneData<S>,
+    cfg: &FinetuneConfig,
+    index: usize,
+    seed: u64,
+) -> Result<TrainItem> {
     let sample = data.sample(index)?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let aug = cfg.data.augmentation.sample(&mut rng)?;
@@ -246,14 +382,10 @@ fn train_item(data: &FinetuneData, cfg: &FinetuneConfig, index: usize, seed: u64
     };
     let map = match (cfg.task, &cfg.model.heads.map) {
         (Task::Segmentation, Some(head)) => {
-            let s = data.split.sample_indices()[index];
-            Some(map_target(
-                data.split.nuscenes(),
-                s,
-                &sample,
-                &aug,
-                &head.output_grid,
-            )?)
+            Some(
+                data.split
+                    .map_target_of(index, &sample, &aug, &head.output_grid)?,
+            )
         }
         _ => None,
     };
@@ -280,15 +412,18 @@ pub fn augmented_points(sample: &Sample, aug: &BevAugmentation) -> Result<Vec<[f
         .collect())
 }
 
-/// The index of a sample annotation's class in BEVFusion's class order, `None` for non-nuScenes labels.
+/// The head index of a sample annotation's class within its dataset's class set: a nuScenes class in
+/// BEVFusion's order ([`NUSCENES_CLASSES`]), a Waymo class in [`crate::WAYMO_CLASSES`] order (`None` for
+/// signs). Each dataset's samples carry only its own labels, and [`FinetuneConfig::validate`] checks that the
+/// head predicts as many classes as the format has.
 pub fn class_index(label: &ClassLabel) -> Option<usize> {
     match label {
         ClassLabel::Detection(c) => NUSCENES_CLASSES.iter().position(|n| *n == c.name()),
-        ClassLabel::Waymo(_) => None,
+        ClassLabel::Waymo(c) => crate::waymo::waymo_class_index(*c),
     }
 }
 
-/// The training boxes of a sample: nuScenes classes with at least one LiDAR point (the devkit infos'
+/// The training boxes of a sample: the dataset's classes with at least one LiDAR point (the devkit infos'
 /// `valid_flag`), augmented, whose centres lie inside the LiDAR grid (BEVFusion's `ObjectRangeFilter`);
 /// unknown (NaN) velocities become 0, as mmdet3d does.
 pub fn gt_boxes(sample: &Sample, aug: &BevAugmentation, model: &BevFusionConfig) -> Result<Vec<GtBox>> {

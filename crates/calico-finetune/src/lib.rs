@@ -1,5 +1,5 @@
 //! Fine-tuning pre-trained BEV encoders on a fraction of the labels, for 3-D detection and BEV map
-//! segmentation, with nuScenes evaluation and the label-efficiency table.
+//! segmentation, with nuScenes or Waymo evaluation and the label-efficiency table.
 //!
 //! # Overview
 //!
@@ -8,16 +8,21 @@
 //!   [`FinetuneConfig::with_overrides`]): the [`Task`], the label fraction, the pre-trained init, the data and
 //!   augmentations, the whole BEVFusion model ([`calico_models::config::BevFusionConfig`]), optimisation and
 //!   evaluation.
-//! - [`FinetuneData`] opens the label fraction (every `round(1/f)`-th scene of the training split, spec §6);
+//! - [`FinetuneData`] opens the label fraction (every `round(1/f)`-th scene of the training split, spec §6;
+//!   `data.format` nuScenes or Waymo through [`calico_data::open_dataset`], Waymo keeping whole segments);
 //!   [`build_batch`] makes the typed [`TrainBatch`] of a step, with BEVFusion's global rotation / scale /
 //!   translation / flip applied to points, boxes, camera geometry and map targets alike.
 //! - [`load_init`] puts a pre-training run's encoders in place (`encoders.lidar.*` from its LiDAR stage,
 //!   `encoders.camera.*` from its camera stage), after checking that the run's encoder configs equal the
 //!   model's; fuser, decoder and heads stay random.
 //! - [`run`] / [`resume`]: the run folder (`config.toml`, `init.json`, `metrics.jsonl`, `loss.png`,
-//!   `checkpoints/{last,final}.safetensors`, `summary.json`), then the evaluation: `results_nusc.json` in
-//!   the official submission format and `metrics.json` (detection: the `cargo xtask eval` object;
-//!   segmentation: IoU per class at BEVFusion's thresholds and mIoU).
+//!   `checkpoints/{last,final}.safetensors`, `summary.json`, and `run.lock`, held while a process trains
+//!   into it), then the evaluation: `results_nusc.json` in the official submission format and `metrics.json`
+//!   (detection: the `cargo xtask eval` object; segmentation: IoU per class at BEVFusion's thresholds and
+//!   mIoU).
+//! - Waymo ([`FinetuneConfig::for_dataset`]): detection only, over [`WAYMO_CLASSES`] (vehicle, pedestrian,
+//!   cyclist) in the vehicle frame; the evaluation writes `results_waymo.json` ([`WaymoResults`]) and a
+//!   `metrics.json` with AP / APH at LEVEL_1 and LEVEL_2 from [`calico_eval::waymo`].
 //! - [`FinetunedModel`] opens a run folder for inference: evaluation samples, detections, submission,
 //!   metrics (the API the robustness harness builds on).
 //! - [`table`]: the paper's label-efficiency table in miniature (pre-training every method, fine-tuning every
@@ -62,14 +67,17 @@ mod predict;
 pub mod table;
 mod table_report;
 mod train;
+mod waymo;
 
 pub use config::{
-    EvalConfig, FinetuneConfig, FinetuneDataConfig, Preset, Task, TrainConfig, modality_name, parse_modality,
-    set_task_heads, tiny_map_grid, tiny_model,
+    EvalConfig, FinetuneConfig, FinetuneDataConfig, Preset, Task, TrainConfig, WAYMO_Z_RANGE_M,
+    head_num_classes, modality_name, parse_modality, set_num_classes, set_task_heads, tiny_map_grid,
+    tiny_model,
 };
 pub use data::{
-    FinetuneData, ImageBatch, InputBatch, TrainBatch, augmented_points, batch_rng, build_batch, class_index,
-    epoch_order, eval_input, gt_boxes, load_options, map_target, schedule_steps, steps_per_epoch,
+    FinetuneData, ImageBatch, InputBatch, LabelSource, TrainBatch, augmented_points, batch_rng, build_batch,
+    class_index, dataset_spec, epoch_order, eval_input, gt_boxes, load_options, map_target, schedule_steps,
+    steps_per_epoch,
 };
 pub use error::{Error, Result};
 pub use model::{CAMERA_PREFIX, InitReport, LIDAR_PREFIX, LoadedPart, Network, load_init, stage_checkpoint};
@@ -79,4 +87,8 @@ pub use predict::{
 pub use table_report::{Aggregate, CellResult, aggregate, markdown, mean_std, read_cells, write_reports};
 pub use train::{
     FinetuneSummary, Observer, RunOptions, Silent, StepRecord, logged_losses, read_summary, resume, run,
+};
+pub use waymo::{
+    SYNTHETIC_WAYMO_ROOT, WAYMO_CLASSES, WaymoResultBox, WaymoResults, class_names, ensure_synthetic_waymo,
+    num_classes, waymo_class_index, waymo_prediction,
 };

@@ -1,11 +1,11 @@
 //! A fine-tuned model opened from its run folder: evaluation samples, predictions, the official submission,
-//! and the metrics (nuScenes detection, BEV map segmentation).
+//! and the metrics (nuScenes detection, BEV map segmentation, Waymo detection AP/APH).
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
-use calico_data::nuscenes::{MapClass, NuScenes, NuScenesSplit, Split};
-use calico_data::{DetectionClass, Sample, SceneDataset};
+use calico_data::nuscenes::{MapClass, NuScenes, Split};
+use calico_data::{AnyDataset, DatasetKind, DetectionClass, Sample, SceneDataset};
+use calico_eval::waymo::{WaymoEvalConfig, WaymoFrameKey, WaymoPrediction, WaymoReport};
 use calico_eval::{PredictedBox, Report, Results, SegmentationMetric, Submission};
 use calico_models::config::NUSCENES_CLASSES;
 use calico_models::heads::Detection;
@@ -14,7 +14,7 @@ use nalgebra::{UnitQuaternion, Vector3};
 use serde::Serialize;
 
 use crate::config::{FinetuneConfig, Task};
-use crate::data::{eval_input, load_options};
+use crate::data::{dataset_spec, eval_input};
 use crate::error::{Error, Result};
 use crate::model::{Network, submission_meta};
 
@@ -99,18 +99,16 @@ impl FinetunedModel {
         &self.net
     }
 
-    fn eval_split(&self) -> Result<NuScenesSplit> {
-        let nusc = Arc::new(NuScenes::open(self.cfg.eval_root(), &self.cfg.data.version)?);
-        Ok(NuScenesSplit::new(
-            nusc,
-            &Split::parse(&self.cfg.data.eval_split),
-            load_options(&self.cfg),
-        )?)
+    /// The evaluation split in the run's `data.format` (nuScenes split, or the Waymo sub-folder), opened with
+    /// the run's load options.
+    pub fn eval_dataset(&self) -> Result<AnyDataset> {
+        let spec = dataset_spec(&self.cfg, self.cfg.eval_root(), &self.cfg.data.eval_split);
+        Ok(calico_data::open_dataset(&spec)?)
     }
 
     /// Loads the evaluation split's samples exactly as evaluation feeds them (same LoadOptions: sweeps, images).
     pub fn eval_samples(&self) -> Result<Vec<Sample>> {
-        let split = self.eval_split()?;
+        let split = self.eval_dataset()?;
         (0..split.len()).map(|i| Ok(split.get(i)?)).collect()
     }
 
@@ -151,6 +149,12 @@ impl FinetunedModel {
 
     /// The official submission of those detections (global frame, class names, attributes), for calico_eval.
     pub fn submission(&self, samples: &[Sample], dets: &[Vec<Detection>]) -> Result<Submission> {
+        if self.cfg.data.format != DatasetKind::NuScenes {
+            return Err(Error::InvalidArgument(format!(
+                "the nuScenes submission needs a nuscenes run, this one is {} (use waymo_predictions)",
+                self.cfg.data.format.name()
+            )));
+        }
         if samples.len() != dets.len() {
             return Err(Error::InvalidArgument(format!(
                 "{} samples but {} detection lists",
@@ -169,6 +173,50 @@ impl FinetunedModel {
             meta: submission_meta(self.cfg.modality()),
             results: Results(results),
         })
+    }
+
+    /// The Waymo predictions of those detections (one per detection of a [`crate::WAYMO_CLASSES`] class with a
+    /// valid box, keyed by [`WaymoFrameKey::of_sample`], by descending score within a frame).
+    pub fn waymo_predictions(
+        &self,
+        samples: &[Sample],
+        dets: &[Vec<Detection>],
+    ) -> Result<Vec<WaymoPrediction>> {
+        if self.cfg.data.format != DatasetKind::Waymo {
+            return Err(Error::InvalidArgument(format!(
+                "waymo predictions need a waymo run, this one is {}",
+                self.cfg.data.format.name()
+            )));
+        }
+        if samples.len() != dets.len() {
+            return Err(Error::InvalidArgument(format!(
+                "{} samples but {} detection lists",
+                samples.len(),
+                dets.len()
+            )));
+        }
+        let mut out = Vec::new();
+        for (s, d) in samples.iter().zip(dets) {
+            let key = WaymoFrameKey::of_sample(s);
+            let mut frame: Vec<WaymoPrediction> = d
+                .iter()
+                .filter_map(|det| crate::waymo::waymo_prediction(&key, det))
+                .collect();
+            frame.sort_by(|a, b| b.score.total_cmp(&a.score));
+            out.extend(frame);
+        }
+        Ok(out)
+    }
+
+    /// Waymo AP / APH at LEVEL_1 and LEVEL_2 ([`WaymoEvalConfig::official`]: vehicle, pedestrian, cyclist) of
+    /// predictions against the labels of the run's evaluation split (calico_eval).
+    pub fn evaluate_waymo(&self, predictions: &[WaymoPrediction]) -> Result<WaymoReport> {
+        let gts = calico_eval::waymo::waymo_ground_truth(&self.eval_dataset()?)?;
+        Ok(calico_eval::waymo::evaluate_waymo(
+            &gts,
+            predictions,
+            &WaymoEvalConfig::official(),
+        )?)
     }
 
     /// nuScenes detection metrics of a submission on the run's evaluation split (calico_eval).
@@ -221,11 +269,20 @@ impl FinetunedModel {
         })
     }
 
-    /// Evaluates the run on its evaluation split and writes `results_nusc.json` (detection, the official
-    /// format, written before the metrics are computed from it) and `metrics.json` into `run_dir`.
+    /// Evaluates the run on its evaluation split and writes `results_nusc.json` (nuScenes detection, the
+    /// official format) or `results_waymo.json` (Waymo detection), each written before the metrics are computed
+    /// from it, and `metrics.json` into `run_dir`.
     pub fn evaluate_into(&self, run_dir: &Path) -> Result<EvalOutcome> {
         let samples = self.eval_samples()?;
         let outcome = match self.cfg.task {
+            Task::Detection if self.cfg.data.format == DatasetKind::Waymo => {
+                let dets = self.predict(&samples)?;
+                let preds = self.waymo_predictions(&samples, &dets)?;
+                let path = run_dir.join("results_waymo.json");
+                crate::waymo::WaymoResults::new(&preds).write(&path)?;
+                let preds = crate::waymo::WaymoResults::read(&path)?.predictions();
+                EvalOutcome::Waymo(Box::new(self.evaluate_waymo(&preds)?))
+            }
             Task::Detection => {
                 let dets = self.predict(&samples)?;
                 let sub = self.submission(&samples, &dets)?;
@@ -238,6 +295,7 @@ impl FinetunedModel {
         };
         let json = match &outcome {
             EvalOutcome::Detection(r) => serde_json::to_string_pretty(r.as_ref()),
+            EvalOutcome::Waymo(r) => serde_json::to_string_pretty(r.as_ref()),
             EvalOutcome::Segmentation(r) => serde_json::to_string_pretty(r),
         }
         .map_err(|e| Error::InvalidArgument(e.to_string()))?;
@@ -254,6 +312,8 @@ pub enum EvalOutcome {
     Detection(Box<Report>),
     /// Map segmentation IoU.
     Segmentation(SegmentationReport),
+    /// Waymo detection AP / APH at LEVEL_1 and LEVEL_2 (the JSON of `calico_eval::waymo::WaymoReport`).
+    Waymo(Box<WaymoReport>),
 }
 
 impl EvalOutcome {
@@ -261,7 +321,15 @@ impl EvalOutcome {
     pub fn detection(&self) -> Option<(f64, f64)> {
         match self {
             EvalOutcome::Detection(r) => Some((r.nds, r.map)),
-            EvalOutcome::Segmentation(_) => None,
+            EvalOutcome::Segmentation(_) | EvalOutcome::Waymo(_) => None,
+        }
+    }
+
+    /// The Waymo metrics of a Waymo detection run.
+    pub fn waymo(&self) -> Option<&WaymoReport> {
+        match self {
+            EvalOutcome::Waymo(r) => Some(r),
+            EvalOutcome::Detection(_) | EvalOutcome::Segmentation(_) => None,
         }
     }
 
@@ -269,7 +337,7 @@ impl EvalOutcome {
     pub fn miou(&self) -> Option<f64> {
         match self {
             EvalOutcome::Segmentation(r) => Some(r.miou),
-            EvalOutcome::Detection(_) => None,
+            EvalOutcome::Detection(_) | EvalOutcome::Waymo(_) => None,
         }
     }
 }

@@ -179,9 +179,10 @@ pub struct TableConfig {
 }
 
 impl TableConfig {
-    /// The full table of `cargo xtask table`, sized to take about an hour on two cores (see the report in
-    /// the crate's notes): 21 + 5 scenes of 4 keyframes, 5 / 10 / 20 % labels (1 / 2 / 4 scenes), 3 seeds,
-    /// 200 + 150 pre-training steps per method, 20 fine-tune steps per cell.
+    /// The full table of `cargo xtask table`, sized to take about an hour on two cores (see the README):
+    /// 21 + 5 scenes of 4 keyframes, 5 / 10 / 20 % labels (1 / 2 / 4 scenes), 3 seeds, 200 + 150
+    /// pre-training steps per method (precise BN at the end of each stage), 40 fine-tune steps per cell at
+    /// lr 5e-3 with precise BN on 16 batches before the evaluation.
     pub fn tiny() -> Self {
         TableConfig {
             world: TableWorld {
@@ -208,10 +209,12 @@ impl TableConfig {
             .collect(),
             finetune_overrides: vec![
                 "train.epochs=1".into(),
-                "train.min_steps=20".into(),
-                "train.max_steps=20".into(),
-                "train.schedule.warmup_steps=3".into(),
-                "train.checkpoint_every_steps=10".into(),
+                "train.min_steps=40".into(),
+                "train.max_steps=40".into(),
+                "train.optim.lr=5e-3".into(),
+                "train.schedule.warmup_steps=4".into(),
+                "train.checkpoint_every_steps=20".into(),
+                "train.precise_bn_batches=16".into(),
             ],
             fractions: vec![0.05, 0.1, 0.2],
             seeds: vec![0, 1, 2],
@@ -256,20 +259,12 @@ impl TableConfig {
 
     /// Parses and checks a TOML document.
     pub fn from_toml_str(text: &str, origin: &Path) -> Result<Self> {
-        let cfg: Self = toml::from_str(text).map_err(|e| Error::Config {
-            path: origin.to_path_buf(),
-            reason: e.to_string(),
-        })?;
-        cfg.validate()?;
-        Ok(cfg)
+        calico_train::config::from_toml_str(text, origin, Self::validate)
     }
 
     /// The config as TOML.
     pub fn to_toml(&self) -> Result<String> {
-        toml::to_string_pretty(self).map_err(|e| Error::Config {
-            path: PathBuf::from("<memory>"),
-            reason: e.to_string(),
-        })
+        Ok(calico_train::config::to_toml(self)?)
     }
 
     /// Checks ranges.

@@ -207,15 +207,17 @@ pub fn write_reports(cfg: &TableConfig, out: &Path, cells: &[CellResult]) -> Res
     let json = serde_json::json!({"aggregates": aggs, "cells": cells});
     let text = serde_json::to_string_pretty(&json).map_err(|e| Error::InvalidArgument(e.to_string()))?;
     calico_train::write_atomic(&out.join("table.json"), text.as_bytes())?;
-    for (file, title, pick) in [
+    for (file, title, metric, pick) in [
         (
             "table.png",
             "NDS (x100) vs label fraction (%)",
+            "NDS x100 (mean over seeds)",
             (|a: &Aggregate| a.nds) as fn(&Aggregate) -> _,
         ),
         (
             "table_miou.png",
             "mIoU (x100) vs label fraction (%)",
+            "mIoU x100 (mean over seeds)",
             |a: &Aggregate| a.miou,
         ),
     ] {
@@ -233,7 +235,13 @@ pub fn write_reports(cfg: &TableConfig, out: &Path, cells: &[CellResult]) -> Res
             .filter(|s| !s.points.is_empty())
             .collect();
         if !series.is_empty() {
-            calico_train::plot_series(&out.join(file), title, &series, (900, 560))?;
+            calico_train::plot_series_with_axes(
+                &out.join(file),
+                title,
+                ("label fraction (%)", metric),
+                &series,
+                (900, 560),
+            )?;
         }
     }
     Ok(())

@@ -60,7 +60,7 @@ pub struct FinetuneSummary {
     pub run_dir: PathBuf,
     /// Labelled keyframes.
     pub keyframes: usize,
-    /// The fraction's scene names.
+    /// The fraction's scene (nuScenes) or segment (Waymo) names.
     pub scenes: Vec<String>,
     /// What the pre-trained init loaded (`None`: random init, or a resumed run).
     pub init: Option<InitReport>,
@@ -130,6 +130,7 @@ pub fn run(
 ) -> Result<FinetuneSummary> {
     cfg.validate()?;
     let dir = RunDir::create(run_dir)?;
+    let _lock = lock_run(run_dir)?;
     let config_path = dir.config_path();
     if config_path.exists() {
         if !options.resume {
@@ -147,10 +148,14 @@ pub fn run(
     } else {
         calico_train::write_atomic(&config_path, cfg.to_toml()?.as_bytes())?;
     }
-    let data = FinetuneData::open(cfg)?;
+    let data = FinetuneData::open_any(cfg)?;
     let scenes = data.scene_names();
+    let unit = match cfg.data.format {
+        calico_data::DatasetKind::NuScenes => "scenes",
+        calico_data::DatasetKind::Waymo => "segments",
+    };
     observer.message(&format!(
-        "label fraction {}: {} keyframes of {} scenes ({})",
+        "label fraction {}: {} keyframes of {} {unit} ({})",
         cfg.fraction,
         data.len(),
         scenes.len(),
@@ -202,6 +207,13 @@ pub fn run(
     plot_loss(&ctx)?;
     let stopped = stop < total;
     if !stopped && !fin.exists() {
+        if cfg.train.precise_bn_batches > 0 {
+            observer.message(&format!(
+                "precise BN: recalibrating the running statistics on {} training batches",
+                cfg.train.precise_bn_batches
+            ));
+            recalibrate_bn(&ctx, &net)?;
+        }
         save_checkpoint(&fin, &net.varmap, Some(&opt), &ctx.meta(total, f64::NAN))?;
     }
     let (mut metrics, mut eval_wall_s) = (None, 0.0);
@@ -231,6 +243,33 @@ pub fn run(
     let json = serde_json::to_string_pretty(&summary).map_err(|e| Error::InvalidArgument(e.to_string()))?;
     calico_train::write_atomic(&run_dir.join("summary.json"), json.as_bytes())?;
     Ok(summary)
+}
+
+/// Takes an advisory lock on `<run>/run.lock` for the life of the returned file (as pre-training does), so two
+/// processes never train into one folder; the operating system releases it when the process ends, however it
+/// ends, so the file a crashed run leaves behind does not block `--resume`.
+fn lock_run(run_dir: &Path) -> Result<std::fs::File> {
+    let path = run_dir.join("run.lock");
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(io_err("open", &path))?;
+    match file.try_lock() {
+        Ok(()) => Ok(file),
+        Err(std::fs::TryLockError::WouldBlock) => Err(Error::Run {
+            path: run_dir.to_path_buf(),
+            reason: "is in use by another fine-tuning process (run.lock is held); wait for it or pick a new \
+                     folder"
+                .into(),
+        }),
+        Err(std::fs::TryLockError::Error(e)) => Err(Error::Io {
+            op: "lock",
+            path,
+            source: e,
+        }),
+    }
 }
 
 /// Continues the run in `run_dir` with the config stored there.
@@ -349,6 +388,17 @@ fn train_step(
         Err(e) => return Err(e.into()),
     };
     Ok((value, stats.lr, stats.grad_norm))
+}
+
+/// Precise BN after the last step: the batches of steps `total..total + precise_bn_batches` (a pure function
+/// of the config and the data, like every training batch) forwarded in training mode under
+/// [`calico_models::nn::recalibrate_batch_norm`]. A run interrupted here redoes it from `last` on resume.
+fn recalibrate_bn(ctx: &Ctx, net: &Network) -> Result<()> {
+    calico_models::nn::recalibrate_batch_norm(ctx.cfg.train.precise_bn_batches, |k| -> Result<()> {
+        let batch = build_batch(ctx.data, ctx.cfg, ctx.total + k as u64)?;
+        net.forward(&batch.input, true)?;
+        Ok(())
+    })
 }
 
 /// Restores weights, optimizer and data position from `last`; returns the step to continue from.

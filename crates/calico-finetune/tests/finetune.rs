@@ -233,6 +233,49 @@ fn same_seed_same_losses_and_resume_is_exact() {
 }
 
 #[test]
+fn precise_bn_rewrites_only_the_running_statistics() {
+    let tmp = tempfile::tempdir().unwrap();
+    let skip = RunOptions {
+        skip_eval: true,
+        ..Default::default()
+    };
+    let net = Network::new(&small(Task::Detection, Modality::Lidar)).unwrap();
+    for batches in [0usize, 3] {
+        let mut cfg = small(Task::Detection, Modality::Lidar);
+        cfg.train.max_steps = Some(2);
+        cfg.train.precise_bn_batches = batches;
+        let dir = tmp.path().join(format!("bn{batches}"));
+        calico_finetune::run(&cfg, &dir, &skip, &mut Silent).unwrap();
+        let last = LoadedCheckpoint::read(&dir.join("checkpoints/last.safetensors"), &Device::Cpu).unwrap();
+        let fin = LoadedCheckpoint::read(&dir.join("checkpoints/final.safetensors"), &Device::Cpu).unwrap();
+        let (mut stats, mut changed) = (0, 0);
+        for (name, _) in named_vars(&net.varmap) {
+            let key = format!("model.{name}");
+            let (a, b) = (
+                values(last.tensor(&key).unwrap()),
+                values(fin.tensor(&key).unwrap()),
+            );
+            if calico_models::nn::is_running_stat(&name) {
+                stats += 1;
+                changed += usize::from(a != b);
+            } else {
+                assert_eq!(a, b, "{key}: a trained weight changed after the last step");
+            }
+        }
+        assert!(stats > 10, "{stats} running statistics");
+        if batches == 0 {
+            assert_eq!(changed, 0);
+        } else {
+            // Every BatchNorm the detector's forward pass reaches was recalibrated.
+            assert_eq!(
+                changed, stats,
+                "{changed} of {stats} running statistics recalibrated"
+            );
+        }
+    }
+}
+
+#[test]
 fn a_tiny_finetune_lowers_its_loss_and_writes_a_valid_submission() {
     let mut cfg = small(Task::Detection, Modality::Lidar);
     cfg.fraction = 0.5;

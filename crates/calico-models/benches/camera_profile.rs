@@ -6,94 +6,25 @@
 //! (the upstream gradient is a fixed seeded tensor). Memory is the peak of live heap bytes
 //! (a counting global allocator) over the run, and the heap growth of one whole-encoder step.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
+mod common;
+
+use std::sync::atomic::Ordering;
 use std::time::Instant;
 
-use calico_geometry::BevAugmentation;
-use calico_geometry::camera::{ImageAugmentation, PinholeCamera};
 use calico_models::camera::{
-    CameraEncoder, CameraEncoderConfig, CameraGeometry, CameraView, GeneralizedLssFpn, ImageBackbone,
-    LssTransform, ResNet, SampleGeometry, Swin, frustum_indices,
+    CameraEncoder, CameraEncoderConfig, GeneralizedLssFpn, ImageBackbone, LssTransform, ResNet, Swin,
+    frustum_indices,
 };
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
-use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
 
-struct Counting;
-
-static LIVE: AtomicUsize = AtomicUsize::new(0);
-static PEAK: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: defers to the system allocator and only counts bytes.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        // SAFETY: same contract as the caller's.
-        let p = unsafe { System.alloc(layout) };
-        if !p.is_null() {
-            let live = LIVE.fetch_add(layout.size(), Ordering::Relaxed) + layout.size();
-            PEAK.fetch_max(live, Ordering::Relaxed);
-        }
-        p
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) };
-        LIVE.fetch_sub(layout.size(), Ordering::Relaxed);
-    }
-}
+use common::{LIVE, PEAK, geometry, randn};
 
 #[global_allocator]
-static ALLOC: Counting = Counting;
+static ALLOC: common::Counting = common::Counting;
 
 fn mib(b: usize) -> f64 {
     b as f64 / (1024.0 * 1024.0)
-}
-
-fn randn(shape: &[usize], seed: u64) -> Tensor {
-    let n: usize = shape.iter().product();
-    let v: Vec<f32> = (0..n)
-        .map(|i| {
-            let h = (i as u64 ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            ((h >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        })
-        .collect();
-    Tensor::from_vec(v, shape, &Device::Cpu).expect("tensor")
-}
-
-fn geometry(b: usize, n: usize, h: usize, w: usize) -> CameraGeometry {
-    let resize = w as f64 / 1600.0;
-    let rh = (900.0 * resize) as i32;
-    let aug = ImageAugmentation {
-        resize,
-        resize_dims_wh_px: [w as u32, rh as u32],
-        crop_px: [0, rh - h as i32, w as i32, rh],
-        flip: false,
-        rotate_deg: 0.0,
-    };
-    let cams: Vec<CameraView> = [0.0f64, 0.95, -0.95, 1.9, -1.9, std::f64::consts::PI]
-        .iter()
-        .cycle()
-        .take(n)
-        .map(|&yaw| {
-            let (s, c) = yaw.sin_cos();
-            let r = Matrix3::from_columns(&[
-                Vector3::new(c, s, 0.0),
-                Vector3::new(0.0, 0.0, -1.0),
-                Vector3::new(-s, c, 0.0),
-            ]);
-            let iso =
-                Isometry3::from_parts(Translation3::new(0.0, 0.5, 1.5), UnitQuaternion::from_matrix(&r));
-            let k = [[1260.0, 0.0, 800.0], [0.0, 1260.0, 450.0], [0.0, 0.0, 1.0]];
-            let cam = PinholeCamera::from_rows(k, 1600, 900, iso.inverse()).expect("camera");
-            CameraView::new(&cam, &aug)
-        })
-        .collect();
-    CameraGeometry {
-        samples: (0..b)
-            .map(|_| SampleGeometry::new(cams.clone(), &BevAugmentation::identity()))
-            .collect(),
-    }
 }
 
 /// A backbone forward in train mode.

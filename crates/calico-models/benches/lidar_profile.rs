@@ -2,68 +2,22 @@
 //! on a seeded synthetic sweep, for the tiny and nuScenes presets.
 //!
 //! `cargo bench -p calico-models --bench lidar_profile -- <preset> <steps>` with preset one of
-//! `tiny-encoder`, `nuscenes-encoder`, `tiny-detector`, `nuscenes-detector`, `tiny-train`, `tiny-parts`
-//! (decoder and head alone), `ops` (single ops), `tiny-train-dump DIR` (inputs for the PyTorch script),
-//! (AdamW steps, for the PyTorch comparison), `all` (default). Run it under `/usr/bin/time -v`
+//! `tiny-encoder`, `nuscenes-encoder`, `tiny-detector`, `nuscenes-detector`, `tiny-train` (with AdamW
+//! steps), `tiny-parts` (decoder and head alone), `ops` (single ops), `tiny-train-dump DIR` (the exact
+//! inputs for the PyTorch scripts), `all` (default). The sweep is `common::synthetic_sweep`. Run it under `/usr/bin/time -v`
 //! for the peak RSS of one preset.
+
+mod common;
 
 use std::time::Instant;
 
-use calico_geometry::Box3d;
 use calico_models::config::BevFusionConfig;
-use calico_models::heads::GtBox;
 use calico_models::lidar::{LidarEncoder, LidarEncoderConfig};
 use calico_models::model::{BevFusion, BevFusionInput, BevFusionTargets, seeded_var_builder};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
-use nalgebra::Point3;
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 
-/// A sweep-sized cloud: 32 rings of ground returns out to 51 m plus points on 20 boxes.
-fn synthetic_sweep(seed: u64) -> (Vec<[f32; 5]>, Vec<GtBox>) {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut pts = Vec::with_capacity(40_000);
-    for ring in 0..32 {
-        let r = 3.0 + 1.5 * ring as f32;
-        for k in 0..900 {
-            let a = (k as f32 + rng.random::<f32>()) / 900.0 * std::f32::consts::TAU;
-            pts.push([
-                r * a.cos(),
-                r * a.sin(),
-                -1.8 + 0.05 * rng.random::<f32>(),
-                rng.random(),
-                0.0,
-            ]);
-        }
-    }
-    let mut gts = Vec::new();
-    for i in 0..20 {
-        let c = Point3::new(rng.random_range(-45.0..45.0), rng.random_range(-45.0..45.0), -1.0);
-        let b = Box3d::new(c, [1.9, 4.5, 1.6], rng.random_range(-3.0..3.0));
-        for _ in 0..300 {
-            let (u, v, w) = (
-                rng.random::<f32>() - 0.5,
-                rng.random::<f32>() - 0.5,
-                rng.random::<f32>() - 0.5,
-            );
-            let (s, co) = b.yaw_rad.sin_cos();
-            let (lx, ly) = (u * 4.5, v * 1.9);
-            pts.push([
-                c.x + co * lx - s * ly,
-                c.y + s * lx + co * ly,
-                c.z + w * 1.6,
-                0.5,
-                0.0,
-            ]);
-        }
-        gts.push(GtBox {
-            bbox: b,
-            label: i % 10,
-        });
-    }
-    (pts, gts)
-}
+use common::synthetic_sweep;
 
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3

@@ -19,9 +19,10 @@
 //! - [`heads`]: [`heads::TransFusionHead`] (heatmap-initialised queries, one transformer decoder
 //!   layer, Hungarian matching via [`heads::linear_sum_assignment`]), [`heads::CenterPointHead`],
 //!   [`heads::BevSegmentationHead`]; box coding ([`heads::BoxCoder`]), Gaussian targets and the
-//!   Gaussian focal, sigmoid focal and L1 losses.
+//!   Gaussian focal, sigmoid focal and L1 losses (the focal losses one fused op each on the CPU).
 //! - [`nn`]: differentiable building blocks candle lacks (LayerNorm, softmax, bilinear upsampling,
-//!   padded max-pool with backward, the every-variable-gets-a-gradient guard).
+//!   padded max-pool with backward, the map head's bilinear grid resample [`nn::GridResample`], the
+//!   every-variable-gets-a-gradient guard).
 //! - [`config::BevFusionConfig`] (strict serde, presets, [`config::Modality`] and
 //!   [`config::DetectionHead`] enums) and [`model::BevFusion`], which composes everything under
 //!   BEVFusion's checkpoint keys (`encoders.lidar.*`, `encoders.camera.*`, `fuser.*`, `decoder.*`,

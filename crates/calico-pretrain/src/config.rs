@@ -268,6 +268,14 @@ pub struct StageConfig {
     pub max_steps: Option<u64>,
     /// Write `checkpoints/last.safetensors` every this many steps (and at the end of the stage).
     pub checkpoint_every_steps: u64,
+    /// Precise-BN recalibration before `final.safetensors` is written: this many batches of the stage (those
+    /// of steps `total, total + 1, ..`) are forwarded in training mode and every BatchNorm's running
+    /// statistics become the average of their batch statistics under the final weights (0 = keep the
+    /// running averages). Short schedules need it, because the LiDAR stage's model is used in evaluation mode
+    /// afterwards (the distillation teacher): with BEVFusion's BN momentum 0.01, 72 steps leave half of every
+    /// running statistic at its initial value.
+    #[serde(default)]
+    pub precise_bn_batches: usize,
 }
 
 /// Everything that determines a pre-training run.
@@ -346,6 +354,7 @@ impl PretrainConfig {
             },
             max_steps: None,
             checkpoint_every_steps: 500,
+            precise_bn_batches: 0,
         };
         PretrainConfig {
             seed: 0,
@@ -398,6 +407,7 @@ impl PretrainConfig {
             },
             max_steps: None,
             checkpoint_every_steps: 10,
+            precise_bn_batches: 8,
         };
         let image = ImageAugmentationConfig {
             final_size_wh_px: [176, 64],
@@ -445,50 +455,24 @@ impl PretrainConfig {
 
     /// Parses a TOML document (`origin` names it in errors); unknown keys are refused.
     pub fn from_toml_str(text: &str, origin: &Path) -> Result<Self> {
-        let cfg: Self = toml::from_str(text).map_err(|e| Error::Config {
-            path: origin.to_path_buf(),
-            reason: e.to_string(),
-        })?;
-        cfg.validate()?;
-        Ok(cfg)
+        calico_train::config::from_toml_str(text, origin, Self::validate)
     }
 
     /// Reads a TOML file.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(crate::error::io_err("read", path))?;
-        Self::from_toml_str(&text, path)
+        calico_train::config::load(path, Self::validate)
     }
 
     /// The config as a TOML document.
     pub fn to_toml(&self) -> Result<String> {
-        toml::to_string_pretty(self).map_err(|e| Error::Config {
-            path: PathBuf::from("<memory>"),
-            reason: e.to_string(),
-        })
+        Ok(calico_train::config::to_toml(self)?)
     }
 
     /// Applies `key=value` overrides with dotted keys (`prc.epochs=3`, `data.root=/data/nuscenes`,
     /// `loss.prc_alpha=0.9`). Values are TOML (`3`, `1e-3`, `true`, `[0.9, 1.1]`, `"text"`); a value that does
     /// not parse as TOML is taken as a string. The result is re-checked strictly, so an unknown key fails.
     pub fn with_overrides<S: AsRef<str>>(&self, overrides: &[S]) -> Result<Self> {
-        let mut table = toml::Table::try_from(self).map_err(|e| Error::Config {
-            path: PathBuf::from("<memory>"),
-            reason: e.to_string(),
-        })?;
-        for raw in overrides {
-            let raw = raw.as_ref();
-            let (key, value) = raw.split_once('=').ok_or_else(|| Error::Override {
-                key: raw.into(),
-                reason: "expected key=value".into(),
-            })?;
-            set_dotted(&mut table, key.trim(), parse_value(value.trim()))?;
-        }
-        let cfg: Self = table.try_into().map_err(|e: toml::de::Error| Error::Config {
-            path: PathBuf::from("<overrides>"),
-            reason: e.to_string(),
-        })?;
-        cfg.validate()?;
-        Ok(cfg)
+        calico_train::config::with_overrides(self, overrides, Self::validate)
     }
 
     /// The config adapted to a dataset format: `data.format`, the format's default pooling
@@ -552,53 +536,6 @@ impl PretrainConfig {
         self.camera.validate()?;
         Ok(())
     }
-}
-
-/// A TOML value from override text; text that is not TOML is a string.
-fn parse_value(raw: &str) -> toml::Value {
-    match format!("v = {raw}").parse::<toml::Table>() {
-        Ok(mut t) => t
-            .remove("v")
-            .unwrap_or_else(|| toml::Value::String(raw.to_string())),
-        Err(_) => toml::Value::String(raw.to_string()),
-    }
-}
-
-/// Sets `a.b.c = value` in `table`; every parent must already be a table.
-fn set_dotted(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()> {
-    let parts: Vec<&str> = key.split('.').collect();
-    if parts.iter().any(|p| p.is_empty()) {
-        return Err(Error::Override {
-            key: key.into(),
-            reason: "empty key segment".into(),
-        });
-    }
-    let (leaf, parents) = parts.split_last().ok_or_else(|| Error::Override {
-        key: key.into(),
-        reason: "empty key".into(),
-    })?;
-    let mut cur = table;
-    for (i, p) in parents.iter().enumerate() {
-        cur = match cur.get_mut(*p) {
-            Some(toml::Value::Table(t)) => t,
-            Some(_) => {
-                let at = parts[..=i].join(".");
-                return Err(Error::Override {
-                    key: key.into(),
-                    reason: format!("`{at}` is not a table"),
-                });
-            }
-            None => {
-                let at = parts[..=i].join(".");
-                return Err(Error::Override {
-                    key: key.into(),
-                    reason: format!("unknown key `{at}`"),
-                });
-            }
-        };
-    }
-    cur.insert((*leaf).to_string(), value);
-    Ok(())
 }
 
 #[cfg(test)]

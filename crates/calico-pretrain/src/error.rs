@@ -15,22 +15,6 @@ pub enum Error {
         /// The underlying error.
         source: std::io::Error,
     },
-    /// A config file or text is not a valid [`crate::PretrainConfig`] (unknown key, wrong type, bad value).
-    #[error("bad config {path}: {reason}")]
-    Config {
-        /// The file (or `<preset>` / `<overrides>`).
-        path: PathBuf,
-        /// What is wrong.
-        reason: String,
-    },
-    /// A `key=value` override could not be applied.
-    #[error("bad override `{key}`: {reason}")]
-    Override {
-        /// The dotted key as given.
-        key: String,
-        /// What is wrong.
-        reason: String,
-    },
     /// An argument or a combination of settings is out of range.
     #[error("invalid argument: {0}")]
     InvalidArgument(String),
@@ -71,7 +55,8 @@ pub enum Error {
     /// A tensor operation failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
-    /// Run folder, checkpoint, optimizer or plot.
+    /// Run folder, checkpoint, optimizer, plot, or a config file / `key=value` override (calico-train's
+    /// shared TOML code names the file or the override).
     #[error(transparent)]
     Train(#[from] calico_train::Error),
     /// Model construction or forward pass.

@@ -228,6 +228,14 @@ pub(crate) fn run_stage(args: StageArgs, observer: &mut dyn Observer) -> Result<
     let wall_s = t0.elapsed().as_secs_f64();
     plot_stage(&ctx)?;
     let outcome = if stop == total {
+        if scfg.precise_bn_batches > 0 {
+            observer.message(&format!(
+                "{}: precise BN on {} batches",
+                stage.name(),
+                scfg.precise_bn_batches
+            ));
+            recalibrate_bn(&ctx, &model)?;
+        }
         let meta = ctx.meta(total, f64::NAN);
         save_checkpoint(&fin, model.varmap(), Some(&opt), &meta)?;
         StageOutcome::Finished
@@ -242,6 +250,19 @@ pub(crate) fn run_stage(args: StageArgs, observer: &mut dyn Observer) -> Result<
     let s = summary(&ctx, outcome, ckpt, start, stop, wall_s)?;
     observer.stage_finished(&s);
     Ok(s)
+}
+
+/// Precise BN at the end of a stage: the batches of steps `total..total + precise_bn_batches` (pure functions
+/// of the config and the data) through the stage's training-mode forward, under
+/// [`calico_models::nn::recalibrate_batch_norm`]; the frozen teacher runs in evaluation mode and is untouched.
+/// A run interrupted here redoes it from `last` on resume.
+fn recalibrate_bn(ctx: &Ctx, model: &StageModel) -> Result<()> {
+    let n = ctx.cfg.stage(ctx.stage).precise_bn_batches;
+    calico_models::nn::recalibrate_batch_norm(n, |k| -> Result<()> {
+        let batch = build_batch(ctx.data, ctx.cfg, ctx.stage, ctx.total + k as u64)?;
+        model.loss(&batch)?;
+        Ok(())
+    })
 }
 
 /// Restores weights, optimizer and position from `last`; returns the step to continue from.

@@ -1,43 +1,27 @@
 //! Opt-in (`CALICO_PYTHON_TESTS=1`): nuscenes-devkit 1.2.0 opens a generated dataset; its `points_in_box` on
 //! the keyframe cloud equals every `num_lidar_pts`, its `box_velocity` equals the simulated velocity, its
 //! multisweep reads 10 sweeps with the expected time lags, the custom splits resolve and every map layer
-//! rasterises. The test creates its own virtualenv under `target/py/calico-sim-devkit` on first run
-//! (`CALICO_DEVKIT_PYTHON` may point at an existing interpreter with the devkit instead).
+//! rasterises. The test uses calico-testkit's virtualenv `target/py/devkit` (created on first run;
+//! `CALICO_DEVKIT_PYTHON` may point at an existing interpreter with the devkit instead).
 
 mod common;
 
 use std::path::PathBuf;
 use std::process::Command;
 
+use calico_testkit::envs::NUSCENES_DEVKIT;
+use calico_testkit::python_tests_enabled;
+
 fn python() -> PathBuf {
-    if let Ok(p) = std::env::var("CALICO_DEVKIT_PYTHON") {
-        return PathBuf::from(p);
+    match std::env::var("CALICO_DEVKIT_PYTHON") {
+        Ok(p) => PathBuf::from(p),
+        Err(_) => NUSCENES_DEVKIT.python().unwrap(),
     }
-    let venv = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../target/py/calico-sim-devkit");
-    let py = venv.join("bin/python");
-    if !py.exists() {
-        let ok = Command::new("python3")
-            .arg("-m")
-            .arg("venv")
-            .arg(&venv)
-            .status()
-            .unwrap()
-            .success();
-        assert!(ok, "cannot create {}", venv.display());
-        let ok = Command::new(&py)
-            .args(["-m", "pip", "install", "-q", "nuscenes-devkit==1.2.0"])
-            .status()
-            .unwrap()
-            .success();
-        assert!(ok, "pip install nuscenes-devkit==1.2.0 failed");
-    }
-    py
 }
 
 #[test]
 fn devkit_agrees_with_the_simulator() {
-    if std::env::var("CALICO_PYTHON_TESTS").as_deref() != Ok("1") {
-        eprintln!("skipped: set CALICO_PYTHON_TESTS=1 to run the nuscenes-devkit oracle");
+    if !python_tests_enabled("run the nuscenes-devkit oracle") {
         return;
     }
     let mut cfg = common::small_config(21);

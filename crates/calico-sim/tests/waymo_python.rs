@@ -3,8 +3,8 @@
 //! numpy port of the official `convert_range_image_to_point_cloud` (calico-data's
 //! `tests/python/waymo_write_frames.py`): the points equal the simulator's within 1e-4 m, and boxes, types,
 //! point counts, difficulty and camera calibrations equal what it wrote. The test shares calico-data's
-//! virtualenv `target/py/waymo` (protobuf, numpy, crc32c, pillow and the unzipped wheel), creating it on first
-//! use.
+//! virtualenv `target/py/waymo` (calico-testkit's `WAYMO_PROTOS`: protobuf, numpy, crc32c, pillow and the
+//! unzipped wheel), creating it on first use.
 
 mod common;
 
@@ -12,52 +12,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use calico_sim::waymo::{WaymoOptions, generate_waymo};
+use calico_testkit::envs::WAYMO_PROTOS;
+use calico_testkit::{python_tests_enabled, run};
 use serde_json::Value;
-
-const WHEEL: &str = "waymo-open-dataset-tf-2-12-0==1.6.7";
-
-fn run(cmd: &mut Command) {
-    let out = cmd.output().unwrap_or_else(|e| panic!("cannot run {cmd:?}: {e}"));
-    assert!(
-        out.status.success(),
-        "{cmd:?} failed:\n{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-}
-
-/// `target/py/waymo` as calico-data's oracle test builds it; returns (python, PYTHONPATH of the wheel).
-fn venv() -> (PathBuf, PathBuf) {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../target/py/waymo");
-    let python = dir.join("bin").join("python");
-    let site = dir.join("wheel-unzipped");
-    let marker = dir.join(".calico-ready");
-    if !marker.exists() {
-        std::fs::create_dir_all(&dir).unwrap();
-        if !python.exists() {
-            run(Command::new("python3").args(["-m", "venv"]).arg(&dir));
-        }
-        run(Command::new(&python).args([
-            "-m", "pip", "install", "-q", "protobuf", "numpy", "crc32c", "pillow",
-        ]));
-        let wheels = dir.join("wheel");
-        run(Command::new(&python)
-            .args(["-m", "pip", "download", "-q", "--no-deps", "-d"])
-            .arg(&wheels)
-            .arg(WHEEL));
-        let wheel = std::fs::read_dir(&wheels)
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .find(|p| p.extension().is_some_and(|e| e == "whl"))
-            .expect("downloaded wheel");
-        run(Command::new(&python)
-            .args(["-m", "zipfile", "-e"])
-            .arg(&wheel)
-            .arg(&site));
-        std::fs::write(&marker, WHEEL).unwrap();
-    }
-    (python, site)
-}
 
 fn bits(v: &Value) -> f64 {
     f64::from_bits(v.as_u64().unwrap())
@@ -73,8 +30,7 @@ fn read_points(path: &Path) -> Vec<[f64; 9]> {
 
 #[test]
 fn official_protos_read_the_simulated_segment() {
-    if std::env::var("CALICO_PYTHON_TESTS").as_deref() != Ok("1") {
-        eprintln!("skipped: set CALICO_PYTHON_TESTS=1 to run the Waymo proto oracle on a simulated segment");
+    if !python_tests_enabled("run the Waymo proto oracle on a simulated segment") {
         return;
     }
     let mut cfg = common::small_config(5);
@@ -92,13 +48,15 @@ fn official_protos_read_the_simulated_segment() {
     .unwrap();
     let out = dir.path().join("check");
     std::fs::create_dir_all(&out).unwrap();
-    let (python, site) = venv();
+    let python = WAYMO_PROTOS.python().unwrap();
+    let site = WAYMO_PROTOS.unzipped_dir();
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/py/waymo_check.py");
     run(Command::new(&python)
         .arg(script)
         .arg(&summary.files[0])
         .arg(&out)
-        .env("PYTHONPATH", &site));
+        .env("PYTHONPATH", &site))
+    .unwrap();
     let v: Value = serde_json::from_str(&std::fs::read_to_string(out.join("frames.json")).unwrap()).unwrap();
     let frames = v["frames"].as_array().unwrap();
     assert_eq!(frames.len(), summary.frame_truth.len());

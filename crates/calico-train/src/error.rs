@@ -26,12 +26,20 @@ pub enum Error {
         /// What is wrong with it.
         reason: String,
     },
-    /// A config could not be serialised or parsed.
+    /// A config could not be serialised or parsed (unknown key, wrong type).
     #[error("bad config {path}: {reason}")]
     BadConfig {
-        /// The config file (or `<memory>`).
+        /// The config file (or `<memory>`, `<overrides>`).
         path: PathBuf,
         /// The parser's message.
+        reason: String,
+    },
+    /// A `key=value` config override could not be applied.
+    #[error("bad override `{text}`: {reason}")]
+    BadOverride {
+        /// The override as given.
+        text: String,
+        /// What is wrong with it.
         reason: String,
     },
     /// The loss became NaN or infinite; the last good checkpoint is kept.

@@ -10,6 +10,8 @@
 //!   [`RngState`] of the run's `ChaCha8Rng` in one safetensors file, written with [`write_atomic`].
 //! - [`MetricsLog`]: an append-only JSON-lines log that drops lines past the checkpoint on resume.
 //! - [`plot_series`]: loss curves as PNG.
+//! - [`config`]: strict TOML for any serde run config: [`config::from_toml_str`], [`config::load`],
+//!   [`config::to_toml`] and dotted `key=value` overrides ([`config::with_overrides`]).
 //!
 //! A key design decision: resuming is exact, not approximate. Everything a step depends on (weights, both
 //! AdamW moments, the step count that drives bias correction and the schedule, and the RNG's word position)
@@ -36,6 +38,7 @@
 
 mod atomic;
 mod checkpoint;
+pub mod config;
 mod error;
 mod optim;
 mod plot;
@@ -45,5 +48,5 @@ pub use atomic::write_atomic;
 pub use checkpoint::{CheckpointMeta, LoadedCheckpoint, RngState, save_checkpoint};
 pub use error::{Error, Result};
 pub use optim::{AdamW, AdamWConfig, CosineSchedule, StepStats, named_vars};
-pub use plot::{Series, plot_series};
+pub use plot::{Series, plot_series, plot_series_with_axes};
 pub use run::{MetricsLog, RunDir};

@@ -41,17 +41,34 @@ fn font_available() -> bool {
     })
 }
 
-const COLORS: [RGBColor; 6] = [
+/// matplotlib's `tab10`: ten distinguishable colours (a series beyond the tenth reuses them).
+const COLORS: [RGBColor; 10] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
     RGBColor(214, 39, 40),
     RGBColor(148, 103, 189),
     RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
 ];
 
-/// Draws `series` into a `width x height` PNG at `path` with a title and a legend.
+/// Draws `series` into a `width x height` PNG at `path` with a title and a legend; the axes read "step"
+/// and "loss" (see [`plot_series_with_axes`] for others).
 pub fn plot_series(path: &Path, title: &str, series: &[Series], size_px: (u32, u32)) -> Result<()> {
+    plot_series_with_axes(path, title, ("step", "loss"), series, size_px)
+}
+
+/// [`plot_series`] with the axis descriptions `(x, y)`.
+pub fn plot_series_with_axes(
+    path: &Path,
+    title: &str,
+    axes: (&str, &str),
+    series: &[Series],
+    size_px: (u32, u32),
+) -> Result<()> {
     let err = |e: String| Error::Plot {
         path: path.to_path_buf(),
         reason: e,
@@ -95,8 +112,8 @@ pub fn plot_series(path: &Path, title: &str, series: &[Series], size_px: (u32, u
         if with_text {
             chart
                 .configure_mesh()
-                .x_desc("step")
-                .y_desc("loss")
+                .x_desc(axes.0)
+                .y_desc(axes.1)
                 .draw()
                 .map_err(|e| err(e.to_string()))?;
         }

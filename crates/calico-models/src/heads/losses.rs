@@ -1,10 +1,43 @@
-//! Losses of the detection and segmentation heads, built from primitive candle ops so that every
-//! one has a gradient: Gaussian focal (CenterNet, Zhou et al. 2019), sigmoid focal (Lin et al.,
-//! "Focal Loss for Dense Object Detection", ICCV 2017) and weighted L1.
+//! Losses of the detection and segmentation heads: Gaussian focal (CenterNet, Zhou et al. 2019),
+//! sigmoid focal (Lin et al., "Focal Loss for Dense Object Detection", ICCV 2017) and weighted L1.
+//!
+//! The focal losses run as one fused custom op with its own backward on the CPU (f32; see
+//! `nn/focal.rs`): one pass forward, one pass backward, f64 partial sums in a fixed order. The
+//! `*_composed` versions build the same losses from primitive candle ops (every one with a
+//! gradient): the path on other devices and dtypes, and the reference the fused ops are tested
+//! against.
 
-use candle_core::{Tensor, Var};
+use candle_core::{DType, Tensor, Var};
 
 use crate::Result;
+use crate::nn::focal::{FocalKind, FocalLoss};
+
+/// Whether the fused CPU op applies to `logits` / `target`.
+fn fused(logits: &Tensor, target: &Tensor) -> bool {
+    logits.device().is_cpu()
+        && logits.dtype() == DType::F32
+        && target.dtype() == DType::F32
+        && logits.elem_count() > 0
+}
+
+/// Per-group sums of the fused focal op; `logits`, `target` are reshaped to `(b, k, m)`.
+fn focal_sums(logits: &Tensor, target: &Tensor, kind: FocalKind, b: usize, k: usize) -> Result<Tensor> {
+    let m = logits.elem_count() / (b * k).max(1);
+    let x = logits.contiguous()?.reshape((b, k, m))?;
+    let t = target.contiguous()?.reshape((b, k, m))?;
+    Ok(x.apply_op2(&t, FocalLoss { kind, groups: k })?)
+}
+
+fn check_same_shape(what: &str, logits: &Tensor, target: &Tensor) -> Result<()> {
+    if logits.dims() != target.dims() {
+        return Err(crate::Error::InvalidArgument(format!(
+            "{what}: logits {:?} vs target {:?}",
+            logits.dims(),
+            target.dims()
+        )));
+    }
+    Ok(())
+}
 
 /// `log(sigmoid(x))` and `log(1 - sigmoid(x))`, numerically stable: `-softplus(∓x)`.
 fn log_sigmoids(logits: &Tensor) -> Result<(Tensor, Tensor)> {
@@ -24,6 +57,15 @@ fn log_sigmoids(logits: &Tensor) -> Result<(Tensor, Tensor)> {
 /// # Shapes
 /// - `logits`, `target`: any shape, equal; output: scalar
 pub fn gaussian_focal_loss_sum(logits: &Tensor, target: &Tensor) -> Result<Tensor> {
+    if fused(logits, target) {
+        check_same_shape("gaussian focal loss", logits, target)?;
+        return Ok(focal_sums(logits, target, FocalKind::Gaussian, 1, 1)?.reshape(())?);
+    }
+    gaussian_focal_loss_sum_composed(logits, target)
+}
+
+/// [`gaussian_focal_loss_sum`] composed from primitive candle ops.
+pub fn gaussian_focal_loss_sum_composed(logits: &Tensor, target: &Tensor) -> Result<Tensor> {
     let p = candle_nn::ops::sigmoid(logits)?.clamp(1e-4f32, 1.0 - 1e-4)?;
     let pos = target.ge(1.0 - 1e-6)?.to_dtype(logits.dtype())?;
     let neg_w = (1.0 - target)?.powf(4.0)?;
@@ -41,6 +83,52 @@ pub fn gaussian_focal_loss_sum(logits: &Tensor, target: &Tensor) -> Result<Tenso
 /// # Shapes
 /// - `logits`, `target`: any shape, equal, `target` in `[0, 1]`; output: scalar
 pub fn sigmoid_focal_loss_sum(
+    logits: &Tensor,
+    target: &Tensor,
+    gamma: f32,
+    alpha: Option<f32>,
+) -> Result<Tensor> {
+    if fused(logits, target) {
+        check_same_shape("sigmoid focal loss", logits, target)?;
+        return Ok(focal_sums(logits, target, sigmoid_kind(gamma, alpha), 1, 1)?.reshape(())?);
+    }
+    sigmoid_focal_loss_sum_composed(logits, target, gamma, alpha)
+}
+
+fn sigmoid_kind(gamma: f32, alpha: Option<f32>) -> FocalKind {
+    let (a_pos, a_neg) = match alpha {
+        Some(a) => (a, 1.0 - a),
+        None => (1.0, 1.0),
+    };
+    FocalKind::Sigmoid { gamma, a_pos, a_neg }
+}
+
+/// [`sigmoid_focal_loss_sum`] per class: the sums over `b` and the spatial dims of each of the `k`
+/// channels.
+///
+/// # Shapes
+/// - `logits`, `target`: `(b, k, ..)`, equal; output `(k,)`
+pub fn sigmoid_focal_loss_per_class(
+    logits: &Tensor,
+    target: &Tensor,
+    gamma: f32,
+    alpha: Option<f32>,
+) -> Result<Tensor> {
+    check_same_shape("sigmoid focal loss", logits, target)?;
+    let (b, k) = (logits.dim(0)?, logits.dim(1)?);
+    if fused(logits, target) {
+        return focal_sums(logits, target, sigmoid_kind(gamma, alpha), b, k);
+    }
+    let per: Vec<Tensor> = (0..k)
+        .map(|c| {
+            sigmoid_focal_loss_sum_composed(&logits.narrow(1, c, 1)?, &target.narrow(1, c, 1)?, gamma, alpha)
+        })
+        .collect::<Result<_>>()?;
+    Ok(Tensor::stack(&per, 0)?)
+}
+
+/// [`sigmoid_focal_loss_sum`] composed from primitive candle ops.
+pub fn sigmoid_focal_loss_sum_composed(
     logits: &Tensor,
     target: &Tensor,
     gamma: f32,

@@ -21,7 +21,10 @@ mod transfusion_assign;
 pub use box_coder::{BoxCoder, CODE_SIZE, Detection, GtBox, draw_gaussian, gaussian_radius, heatmap_radius};
 pub use centerpoint::{CenterPointConfig, CenterPointHead, CenterPointLosses, CenterPointTaskOutput};
 pub use hungarian::linear_sum_assignment;
-pub use losses::{gaussian_focal_loss_sum, grad_norm, sigmoid_focal_loss_sum, weighted_l1_sum};
+pub use losses::{
+    gaussian_focal_loss_sum, gaussian_focal_loss_sum_composed, grad_norm, sigmoid_focal_loss_per_class,
+    sigmoid_focal_loss_sum, sigmoid_focal_loss_sum_composed, weighted_l1_sum,
+};
 pub use segmentation::{BevSegmentationHead, SegmentationHeadConfig};
 pub use transfusion::{
     AssignerConfig, TransFusionConfig, TransFusionHead, TransFusionLossConfig, TransFusionLosses,

@@ -1,12 +1,13 @@
 //! BEV map segmentation head (BEVFusion `heads/segm/vanilla.py`: `BEVGridTransform` +
 //! `BEVSegmentationHead`), with per-class sigmoid focal loss (γ = 2, no α).
 
-use candle_core::{D, Device, Tensor};
+use candle_core::{Device, Tensor};
 use candle_nn::{Conv2dConfig, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use super::losses::sigmoid_focal_loss_sum;
+use super::losses::sigmoid_focal_loss_per_class;
 use crate::lidar::{ConvBnRelu, OutGrid};
+use crate::nn::GridResample;
 use crate::{Error, Result};
 
 /// Map segmentation head configuration.
@@ -42,73 +43,22 @@ impl SegmentationHeadConfig {
     }
 }
 
-/// Precomputed bilinear resampling from one BEV grid to another (zero padding outside).
-#[derive(Debug, Clone)]
-struct GridResample {
-    corners: [Tensor; 4], // u32 flat indices into the input grid, (n_out,)
-    weights: [Tensor; 4], // (1, 1, n_out)
-    out: (usize, usize),
-}
-
-impl GridResample {
-    /// Output cell centres mapped to input cell-centre coordinates `u = (x − x_min)/cell − 0.5`
-    /// (`grid_sample(align_corners=False)`).
-    fn new(input: &OutGrid, output: &OutGrid, dev: &Device) -> Result<Self> {
-        let n = output.nx * output.ny;
-        let mut idx: [Vec<u32>; 4] = std::array::from_fn(|_| Vec::with_capacity(n));
-        let mut w: [Vec<f32>; 4] = std::array::from_fn(|_| Vec::with_capacity(n));
-        for ox in 0..output.nx {
+/// The bilinear resampling of the map head: output cell centres mapped to input cell-centre
+/// coordinates `u = (x − x_min)/cell − 0.5` (`grid_sample(align_corners=False)`), zero padding.
+fn grid_resample(input: &OutGrid, output: &OutGrid, dev: &Device) -> Result<GridResample> {
+    GridResample::from_fn(
+        (input.nx, input.ny),
+        (output.nx, output.ny),
+        |ox, oy| {
             let x = output.x_range_m[0] + (ox as f32 + 0.5) * output.cell_m;
-            let u = (x - input.x_range_m[0]) / input.cell_m - 0.5;
-            for oy in 0..output.ny {
-                let y = output.y_range_m[0] + (oy as f32 + 0.5) * output.cell_m;
-                let v = (y - input.y_range_m[0]) / input.cell_m - 0.5;
-                let (u0, v0) = (u.floor(), v.floor());
-                let (fu, fv) = (u - u0, v - v0);
-                let corners = [
-                    (u0, v0, (1.0 - fu) * (1.0 - fv)),
-                    (u0 + 1.0, v0, fu * (1.0 - fv)),
-                    (u0, v0 + 1.0, (1.0 - fu) * fv),
-                    (u0 + 1.0, v0 + 1.0, fu * fv),
-                ];
-                for (k, (cu, cv, cw)) in corners.into_iter().enumerate() {
-                    let inside = cu >= 0.0 && cv >= 0.0 && cu < input.nx as f32 && cv < input.ny as f32;
-                    idx[k].push(if inside {
-                        cu as u32 * input.ny as u32 + cv as u32
-                    } else {
-                        0
-                    });
-                    w[k].push(if inside { cw } else { 0.0 });
-                }
-            }
-        }
-        let corners = idx.map(|v| Tensor::from_vec(v, n, dev));
-        let weights = w.map(|v| Tensor::from_vec(v, (1, 1, n), dev));
-        let [c0, c1, c2, c3] = corners;
-        let [w0, w1, w2, w3] = weights;
-        Ok(Self {
-            corners: [c0?, c1?, c2?, c3?],
-            weights: [w0?, w1?, w2?, w3?],
-            out: (output.nx, output.ny),
-        })
-    }
-
-    /// # Shapes
-    /// - `x`: `(b, c, nx_in, ny_in)`; output `(b, c, nx_out, ny_out)`
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, c, nx, ny) = x.dims4()?;
-        let flat = x.reshape((b, c, nx * ny))?;
-        let mut acc: Option<Tensor> = None;
-        for (idx, w) in self.corners.iter().zip(&self.weights) {
-            let term = flat.index_select(idx, D::Minus1)?.broadcast_mul(w)?; // (b, c, n_out)
-            acc = Some(match acc {
-                Some(a) => (a + term)?,
-                None => term,
-            });
-        }
-        let out = acc.ok_or_else(|| Error::InvalidArgument("grid resample: no corners".into()))?;
-        Ok(out.reshape((b, c, self.out.0, self.out.1))?)
-    }
+            let y = output.y_range_m[0] + (oy as f32 + 0.5) * output.cell_m;
+            (
+                (x - input.x_range_m[0]) / input.cell_m - 0.5,
+                (y - input.y_range_m[0]) / input.cell_m - 0.5,
+            )
+        },
+        dev,
+    )
 }
 
 /// The BEV map segmentation head (`heads.map`): resample, `conv3×3-BN-ReLU ×2`, `1×1` → logits.
@@ -139,7 +89,7 @@ impl BevSegmentationHead {
         };
         Ok(Self {
             cfg: cfg.clone(),
-            resample: GridResample::new(&input_grid, &cfg.output_grid, vb.device())?,
+            resample: grid_resample(&input_grid, &cfg.output_grid, vb.device())?,
             block1: ConvBnRelu::new(c, c, 3, pad, vb.pp(0), vb.pp(1))?,
             block2: ConvBnRelu::new(c, c, 3, pad, vb.pp(3), vb.pp(4))?,
             classifier: crate::nn::Conv2d::new_with_bias_init(
@@ -177,17 +127,11 @@ impl BevSegmentationHead {
         }
         let (b, k, nx, ny) = logits.dims4()?;
         let per_elem = (b * nx * ny) as f64;
-        let mut per_class = Vec::with_capacity(k);
-        for c in 0..k {
-            let l = sigmoid_focal_loss_sum(
-                &logits.narrow(1, c, 1)?,
-                &target.narrow(1, c, 1)?,
-                self.cfg.focal_gamma,
-                None,
-            )?;
-            per_class.push((l / per_elem)?);
-        }
-        let total = Tensor::stack(&per_class, 0)?.sum_all()?;
+        let sums = (sigmoid_focal_loss_per_class(logits, target, self.cfg.focal_gamma, None)? / per_elem)?;
+        let per_class = (0..k)
+            .map(|c| sums.get(c))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let total = sums.sum_all()?;
         Ok((per_class, total))
     }
 }
@@ -207,7 +151,7 @@ mod tests {
             ny: 4,
         };
         let x = Tensor::arange(0f32, 16.0, &dev)?.reshape((1, 1, 4, 4))?;
-        let same = GridResample::new(&g, &g, &dev)?.forward(&x)?;
+        let same = grid_resample(&g, &g, &dev)?.forward(&x)?;
         assert_eq!(
             same.flatten_all()?.to_vec1::<f32>()?,
             x.flatten_all()?.to_vec1::<f32>()?
@@ -219,7 +163,7 @@ mod tests {
             ny: 2,
             ..g
         };
-        let y = GridResample::new(&g, &half, &dev)?
+        let y = grid_resample(&g, &half, &dev)?
             .forward(&x)?
             .flatten_all()?
             .to_vec1::<f32>()?;

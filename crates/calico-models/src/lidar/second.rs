@@ -8,7 +8,7 @@ use candle_core::Tensor;
 use candle_nn::{Conv2dConfig, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use crate::nn::{BatchNorm2d, BatchNormConfig, Conv2d};
+use crate::nn::{BatchNorm2d, BatchNormConfig, Conv2d, conv_transpose_k_eq_s};
 
 use crate::{Error, Result};
 
@@ -282,32 +282,6 @@ impl SecondFpn {
         }
         Ok(Tensor::cat(&outs, 1)?)
     }
-}
-
-/// Transposed convolution whose kernel equals its stride (no overlap), as a GEMM.
-///
-/// candle's CPU `conv_transpose2d` is a direct loop (spec notes §1.3); with kernel = stride every
-/// output pixel receives exactly one input pixel, so the op is a matmul followed by a pixel shuffle.
-///
-/// # Shapes
-/// - `x`: `(b, c_in, h, w)`, `weight`: `(c_in, c_out, s, s)` (PyTorch layout)
-/// - output: `(b, c_out, h·s, w·s)`
-pub(crate) fn conv_transpose_k_eq_s(x: &Tensor, weight: &Tensor, s: usize) -> Result<Tensor> {
-    let (b, c_in, h, w) = x.dims4()?;
-    let c_out = weight.dim(1)?;
-    if s == 1 {
-        // (c_out, c_in) @ (b, c_in, h·w): a 1×1 conv.
-        let wt = weight.reshape((c_in, c_out))?.t()?;
-        let y = wt.broadcast_matmul(&x.reshape((b, c_in, h * w))?)?;
-        return Ok(y.reshape((b, c_out, h, w))?);
-    }
-    // (c_out·s·s, c_in) @ (b, c_in, h·w) → (b, c_out, s, s, h, w)
-    let wt = weight.reshape((c_in, c_out * s * s))?.t()?;
-    let y = wt.broadcast_matmul(&x.reshape((b, c_in, h * w))?)?;
-    let y = y.reshape((b, c_out, s, s, h, w))?;
-    // → (b, c_out, h, s, w, s): out[.., i·s + di, j·s + dj] = y[.., di, dj, i, j]
-    let y = y.permute((0, 1, 4, 2, 5, 3))?;
-    Ok(y.contiguous()?.reshape((b, c_out, h * s, w * s))?)
 }
 
 #[cfg(test)]

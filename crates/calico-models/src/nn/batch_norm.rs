@@ -11,6 +11,7 @@
 //! `Var`s in the `VarMap` (so they are saved with the weights) but never receive a gradient; see
 //! [`crate::nn::is_running_stat`].
 
+use std::cell::Cell;
 use std::sync::{Arc, Mutex};
 
 use candle_core::{DType, Tensor, Var};
@@ -48,6 +49,65 @@ impl Default for BatchNormConfig {
             momentum: 0.1,
         }
     }
+}
+
+thread_local! {
+    static MOMENTUM_OVERRIDE: Cell<Option<f64>> = const { Cell::new(None) };
+}
+
+/// While alive, every [`BatchNorm2d`] forward in training mode **on this thread** updates its running
+/// statistics with `momentum` instead of its configured one.
+///
+/// This is what precise-BN recalibration needs (Wu & Johnson, "Rethinking 'Batch' in BatchNorm", 2021):
+/// forwarding batch `k = 0, 1, ..` under `MomentumOverride::set(1 / (k + 1))` leaves every running
+/// statistic equal to the plain average of the `k + 1` batch statistics, computed with the final weights.
+/// Short schedules need it: with BEVFusion's momentum 0.01, 20 steps leave 82 % of the running statistics
+/// at their initial values (mean 0, variance 1), and the evaluation-mode network is not the trained one.
+/// Thread-local, so concurrent models on other threads are unaffected; dropping the guard restores the
+/// previous state.
+#[derive(Debug)]
+pub struct MomentumOverride {
+    previous: Option<f64>,
+}
+
+impl MomentumOverride {
+    /// Overrides the momentum (in `(0, 1]`) on this thread until the guard is dropped.
+    pub fn set(momentum: f64) -> Result<Self> {
+        if !(momentum > 0.0 && momentum <= 1.0) {
+            return Err(Error::InvalidArgument(format!(
+                "batch norm momentum override {momentum} is not in (0, 1]"
+            )));
+        }
+        let previous = MOMENTUM_OVERRIDE.with(|c| c.replace(Some(momentum)));
+        Ok(Self { previous })
+    }
+
+    /// The override active on this thread, if any.
+    pub fn current() -> Option<f64> {
+        MOMENTUM_OVERRIDE.with(|c| c.get())
+    }
+}
+
+impl Drop for MomentumOverride {
+    fn drop(&mut self) {
+        MOMENTUM_OVERRIDE.with(|c| c.set(self.previous));
+    }
+}
+
+/// Precise-BN recalibration: calls `forward(k)` for `k in 0..batches`, each a training-mode forward pass
+/// of the model (no optimizer step needed) under [`MomentumOverride`] `1 / (k + 1)`, so that afterwards
+/// every running mean and variance the passes touched is the average of its `batches` batch statistics
+/// under the current weights. `batches == 0` does nothing.
+pub fn recalibrate_batch_norm<F, E>(batches: usize, mut forward: F) -> std::result::Result<(), E>
+where
+    F: FnMut(usize) -> std::result::Result<(), E>,
+    E: From<Error>,
+{
+    for k in 0..batches {
+        let _guard = MomentumOverride::set(1.0 / (k + 1) as f64)?;
+        forward(k)?;
+    }
+    Ok(())
 }
 
 /// Batch normalisation over the channel axis of `(b, c, ..)` tensors.
@@ -107,6 +167,10 @@ impl BatchNorm2d {
 
     fn forward_impl(&self, x: &Tensor, train: bool, relu: bool) -> Result<Tensor> {
         let fused = x.device().is_cpu() && x.dtype() == DType::F32 && x.rank() >= 2;
+        if !fused && train && MomentumOverride::current().is_some() {
+            let y = self.forward_recalibrate(x)?;
+            return Ok(if relu { y.relu()? } else { y });
+        }
         if !fused {
             let y = self.inner.forward_t(x, train)?;
             return Ok(if relu { y.relu()? } else { y });
@@ -141,9 +205,33 @@ impl BatchNorm2d {
         Ok(y)
     }
 
-    /// `running = (1 - momentum) * running + momentum * batch`, with the unbiased batch variance.
+    /// Training-mode forward with tensor ops (devices without the fused op), updating the running
+    /// statistics through [`Self::update_running`] so a [`MomentumOverride`] applies.
+    fn forward_recalibrate(&self, x: &Tensor) -> Result<Tensor> {
+        let c = x.dim(1)?;
+        let xf = x.to_dtype(DType::F32)?;
+        let per_channel = xf.transpose(0, 1)?.contiguous()?.reshape((c, ()))?; // (c, n)
+        let count = per_channel.dim(1)?;
+        let mean = per_channel.mean(1)?;
+        let var = per_channel.broadcast_sub(&mean.unsqueeze(1)?)?.sqr()?.mean(1)?;
+        let f64s = |t: &Tensor| -> Result<Vec<f64>> { Ok(t.to_dtype(DType::F64)?.to_vec1::<f64>()?) };
+        let (mean_v, var_v) = (f64s(&mean)?, f64s(&var)?);
+        let invstd = var_v.iter().map(|v| 1.0 / (v + self.cfg.eps).sqrt()).collect();
+        self.update_running(&Stats::new(mean_v, var_v, invstd, count))?;
+        let mut shape = vec![1usize; x.rank()];
+        shape[1] = c;
+        let scale = (self.weight.to_dtype(DType::F32)? / (var + self.cfg.eps)?.sqrt()?)?;
+        let shift = (self.bias.to_dtype(DType::F32)? - (&mean * &scale)?)?;
+        let y = xf
+            .broadcast_mul(&scale.reshape(shape.as_slice())?)?
+            .broadcast_add(&shift.reshape(shape.as_slice())?)?;
+        Ok(y.to_dtype(x.dtype())?)
+    }
+
+    /// `running = (1 - momentum) * running + momentum * batch`, with the unbiased batch variance
+    /// (`momentum` is the configured one unless a [`MomentumOverride`] is active on this thread).
     fn update_running(&self, st: &Stats) -> Result<()> {
-        let m = self.cfg.momentum;
+        let m = MomentumOverride::current().unwrap_or(self.cfg.momentum);
         let n = st.count as f64;
         let unbias = if n > 1.0 { n / (n - 1.0) } else { 1.0 };
         let dev = self.running_mean.device();

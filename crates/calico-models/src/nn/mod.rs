@@ -15,30 +15,39 @@
 //!   channel-last `(n, c)` rows) one fused custom op, optionally with the ReLU, whose backward is one
 //!   more op; elsewhere candle-nn's batch norm. Used by every module of the crate.
 //! * [`DropPath`]: seeded stochastic depth.
+//! * [`GridResample`]: fixed bilinear resampling of a map (the map head's BEV resample) as one
+//!   gather op whose backward is one scatter, parallel over planes.
 //! * [`Conv2d`]: candle-nn's parameters; on the CPU one custom op: tiled `im2col` + GEMM (the `gemm`
 //!   crate with its AVX-512 kernels, bias fused) and a backward of two GEMMs + `col2im` (faster than
 //!   candle's tiled conv and direct-loop `conv_transpose2d` gradient, and free of candle's
 //!   strided-conv backward bug on mixed-parity sizes). Used by every module of the crate.
 //! * [`ConvModule`]: mmcv's conv + BN + ReLU block, with mmcv's parameter names.
+//! * `conv_transpose_k_eq_s` (crate-private): SECONDFPN's kernel = stride transposed conv as one GEMM
+//!   and a pixel shuffle, one op with its own backward.
 //! * [`vars_without_gradient`]: the guard every module test uses.
 
 mod batch_norm;
 mod batch_norm_op;
 mod conv;
 mod conv_op;
+mod conv_transpose;
 mod drop_path;
+pub(crate) mod focal;
 mod gemm;
 mod grad;
+mod grid_resample;
 mod layer_norm;
 mod pool;
 mod rowwise;
 mod softmax;
 mod upsample;
 
-pub use batch_norm::{BatchNorm2d, BatchNormConfig};
+pub use batch_norm::{BatchNorm2d, BatchNormConfig, MomentumOverride, recalibrate_batch_norm};
 pub use conv::{Conv2d, ConvModule};
+pub(crate) use conv_transpose::conv_transpose_k_eq_s;
 pub use drop_path::DropPath;
 pub use grad::{is_running_stat, vars_without_gradient};
+pub use grid_resample::GridResample;
 pub use layer_norm::LayerNorm;
 pub use pool::max_pool2d;
 pub use softmax::softmax;

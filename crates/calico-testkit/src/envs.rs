@@ -1,0 +1,28 @@
+//! The pinned environments the oracle tests share: one definition per set of pins, so tests that need the same
+//! packages share one virtualenv.
+
+use crate::python::PythonEnv;
+
+/// The waymo-open-dataset wheel whose pregenerated protos and metrics op the Waymo oracles use.
+pub const WAYMO_WHEEL: &str = "waymo-open-dataset-tf-2-12-0==1.6.7";
+
+/// nuscenes-devkit 1.2.0 (the devkit parity and oracle tests of calico-data, calico-sim and calico-eval).
+pub const NUSCENES_DEVKIT: PythonEnv = PythonEnv::new("devkit", &["nuscenes-devkit==1.2.0"]);
+
+/// The official Waymo protos without TensorFlow: protobuf, numpy, crc32c and pillow, and [`WAYMO_WHEEL`]
+/// unzipped (its pregenerated `dataset_pb2`) for `PYTHONPATH` (calico-data's and calico-sim's Waymo oracles).
+pub const WAYMO_PROTOS: PythonEnv = PythonEnv::new(
+    "waymo",
+    &[
+        "protobuf==7.37.0",
+        "numpy==2.4.6",
+        "crc32c==2.9.post0",
+        "pillow==13.0.0",
+    ],
+)
+.with_unzipped_wheels(&[WAYMO_WHEEL]);
+
+/// tensorflow-cpu 2.13.0 (the TensorFlow the wheel's op library was built against; it installs on Python
+/// 3.11) and [`WAYMO_WHEEL`] without its own pinned dependencies (calico-eval's Waymo metrics parity).
+pub const WAYMO_METRICS: PythonEnv =
+    PythonEnv::new("waymo-metrics", &["tensorflow-cpu==2.13.0"]).with_no_deps(&[WAYMO_WHEEL]);

@@ -1,0 +1,51 @@
+//! The one error type of calico-testkit.
+
+use std::path::PathBuf;
+
+/// Everything that can stop a Python test environment from being set up.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A file or folder of the environment could not be read or written.
+    #[error("{op} failed for {path}: {source}")]
+    Io {
+        /// What was being done (`create folder`, `lock`, `write`, ...).
+        op: &'static str,
+        /// The file or folder.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// A command (`python3 -m venv`, `pip install`, an oracle script) could not start or failed.
+    #[error("`{command}` failed: {reason}")]
+    Command {
+        /// The command line (it names the interpreter, so the virtualenv).
+        command: String,
+        /// The exit status and the end of its output, or why it could not start.
+        reason: String,
+    },
+    /// A requirement cannot be used as asked (an unzipped wheel must be pinned `name==version`).
+    #[error("requirement `{requirement}` of {venv}: {reason}")]
+    Requirement {
+        /// The virtualenv folder.
+        venv: PathBuf,
+        /// The requirement as given.
+        requirement: String,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// `Result` with calico-testkit's [`Error`].
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// Wraps an `io::Error` with the operation and the path.
+pub(crate) fn io_err<'a>(
+    op: &'static str,
+    path: &'a std::path::Path,
+) -> impl FnOnce(std::io::Error) -> Error + 'a {
+    move |source| Error::Io {
+        op,
+        path: path.to_path_buf(),
+        source,
+    }
+}
