@@ -130,7 +130,7 @@ pub fn run(
 ) -> Result<FinetuneSummary> {
     cfg.validate()?;
     let dir = RunDir::create(run_dir)?;
-    let _lock = lock_run(run_dir)?;
+    let _lock = calico_train::lock_run_folder(run_dir, "fine-tuning")?;
     let config_path = dir.config_path();
     if config_path.exists() {
         if !options.resume {
@@ -243,33 +243,6 @@ pub fn run(
     let json = serde_json::to_string_pretty(&summary).map_err(|e| Error::InvalidArgument(e.to_string()))?;
     calico_train::write_atomic(&run_dir.join("summary.json"), json.as_bytes())?;
     Ok(summary)
-}
-
-/// Takes an advisory lock on `<run>/run.lock` for the life of the returned file (as pre-training does), so two
-/// processes never train into one folder; the operating system releases it when the process ends, however it
-/// ends, so the file a crashed run leaves behind does not block `--resume`.
-fn lock_run(run_dir: &Path) -> Result<std::fs::File> {
-    let path = run_dir.join("run.lock");
-    let file = std::fs::OpenOptions::new()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .open(&path)
-        .map_err(io_err("open", &path))?;
-    match file.try_lock() {
-        Ok(()) => Ok(file),
-        Err(std::fs::TryLockError::WouldBlock) => Err(Error::Run {
-            path: run_dir.to_path_buf(),
-            reason: "is in use by another fine-tuning process (run.lock is held); wait for it or pick a new \
-                     folder"
-                .into(),
-        }),
-        Err(std::fs::TryLockError::Error(e)) => Err(Error::Io {
-            op: "lock",
-            path,
-            source: e,
-        }),
-    }
 }
 
 /// Continues the run in `run_dir` with the config stored there.

@@ -343,3 +343,23 @@ fn small_camera() -> calico_models::camera::CameraEncoderConfig {
     c.vtransform.grid.y_bound_m = [-25.6, 25.6, 1.6];
     c
 }
+
+#[test]
+fn the_default_pretraining_encoders_fit_the_tiny_fusion_finetune() {
+    // `cargo xtask pretrain` (tiny) then `cargo xtask finetune --modality fusion --init RUN` must load both
+    // encoders: `load_init` refuses any difference.
+    let pre = PretrainConfig::tiny();
+    for task in [Task::Detection, Task::Segmentation] {
+        let ft = FinetuneConfig::preset(Preset::Tiny, task, Modality::Fusion).unwrap();
+        assert_eq!(
+            ft.model.lidar.as_ref(),
+            Some(&pre.lidar),
+            "{task:?} LiDAR encoder"
+        );
+        assert_eq!(
+            ft.model.camera.as_ref(),
+            Some(&pre.camera),
+            "{task:?} camera encoder"
+        );
+    }
+}

@@ -340,7 +340,10 @@ fn a_run_folder_in_use_is_refused_and_a_stale_lock_does_not_block_resume() {
         ..Default::default()
     };
     let err = calico_finetune::run(&cfg, &dir, &skip, &mut Silent).unwrap_err();
-    assert!(matches!(err, Error::Run { .. }), "{err}");
+    assert!(
+        matches!(err, Error::Train(calico_train::Error::RunLocked { .. })),
+        "{err}"
+    );
     assert!(
         err.to_string().contains("in use by another fine-tuning process"),
         "{err}"

@@ -389,9 +389,10 @@ impl PretrainConfig {
     }
 
     /// CPU-sized, the default: the synthetic world in `data/synthetic` (keyframe sweep only), the tiny
-    /// encoders of calico-models (LiDAR 96 ch @ 128x128, 0.8 m; camera ResNet-10 + LSS 16 ch @ 64x64, 1.6 m,
-    /// 176x64 images), N = M = 256, AdamW lr 1e-3 with an 8-step warm-up, batch 2, 6 epochs per stage (the
-    /// default run on the 24-keyframe world takes about 5 minutes on 2 cores; measured in the report).
+    /// encoders of calico-models (LiDAR 96 ch @ 128x128, 0.8 m; camera ResNet-10 + LSS 16 ch on the same
+    /// 128x128 grid, no BEV downsample, so a fusion fine-tune loads it; 176x64 images), N = M = 256, AdamW lr
+    /// 1e-3 with an 8-step warm-up, batch 2, 6 epochs per stage, precise BN on 8 batches after each stage
+    /// (the default run on the 24-keyframe world takes a few minutes on 2 cores; measured in the README).
     pub fn tiny() -> Self {
         let stage = StageConfig {
             epochs: 6,
@@ -437,7 +438,12 @@ impl PretrainConfig {
             },
             pooling: PoolingConfig::nuscenes(),
             lidar: LidarEncoderConfig::tiny(),
-            camera: CameraEncoderConfig::tiny(),
+            camera: {
+                // On the LiDAR grid (128 x 128 @ 0.8 m, no BEV downsample), as the tiny fusion fine-tune needs.
+                let mut camera = CameraEncoderConfig::tiny();
+                camera.vtransform.downsample = 1;
+                camera
+            },
             head: HeadConfig {
                 hidden_dim: 128,
                 out_dim: 64,

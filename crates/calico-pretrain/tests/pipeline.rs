@@ -42,6 +42,8 @@ fn small(root: &Path) -> PretrainConfig {
             "lidar.voxelize.max_pillars=4000",
             "camera.vtransform.image_size_hw_px=[32, 88]",
             "camera.vtransform.feature_size_hw=[4, 11]",
+            // The camera BEV on the 1.6 m LiDAR grid above (64 x 64), as distillation needs.
+            "camera.vtransform.downsample=2",
             "data.image.final_size_wh_px=[88, 32]",
             "data.image.resize_range=[0.9, 1.0]",
             "sampler.n_rich=32",

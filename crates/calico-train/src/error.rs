@@ -53,6 +53,16 @@ pub enum Error {
     /// An argument is out of its documented range.
     #[error("invalid argument: {0}")]
     InvalidArgument(String),
+    /// Another process holds the run folder's `run.lock`.
+    #[error(
+        "run folder {path} is in use by another {what} process (run.lock is held); wait for it or pick another folder"
+    )]
+    RunLocked {
+        /// The run folder.
+        path: PathBuf,
+        /// The kind of run (`pre-training`, `fine-tuning`).
+        what: &'static str,
+    },
     /// The loss plot could not be drawn.
     #[error("plot {path}: {reason}")]
     Plot {

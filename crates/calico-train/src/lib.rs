@@ -49,4 +49,4 @@ pub use checkpoint::{CheckpointMeta, LoadedCheckpoint, RngState, save_checkpoint
 pub use error::{Error, Result};
 pub use optim::{AdamW, AdamWConfig, CosineSchedule, StepStats, named_vars};
 pub use plot::{Series, plot_series, plot_series_with_axes};
-pub use run::{MetricsLog, RunDir};
+pub use run::{MetricsLog, RunDir, lock_run_folder};

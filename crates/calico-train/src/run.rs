@@ -17,6 +17,32 @@ use serde::de::DeserializeOwned;
 use crate::atomic::write_atomic;
 use crate::error::{Error, Result, io_err};
 
+/// Takes an advisory lock on `<run_dir>/run.lock` for the life of the returned file, so two processes never
+/// train into one folder; the operating system releases it when the process ends, however it ends, so the file
+/// a crashed run leaves behind never blocks a resume. `what` names the kind of run in the error
+/// (`pre-training`, `fine-tuning`).
+pub fn lock_run_folder(run_dir: &Path, what: &'static str) -> Result<File> {
+    let path = run_dir.join("run.lock");
+    let file = OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(io_err("open", &path))?;
+    match file.try_lock() {
+        Ok(()) => Ok(file),
+        Err(fs::TryLockError::WouldBlock) => Err(Error::RunLocked {
+            path: run_dir.to_path_buf(),
+            what,
+        }),
+        Err(fs::TryLockError::Error(e)) => Err(Error::Io {
+            op: "lock",
+            path,
+            source: e,
+        }),
+    }
+}
+
 /// One training run's folder.
 #[derive(Debug, Clone)]
 pub struct RunDir {
