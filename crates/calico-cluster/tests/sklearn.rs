@@ -1,48 +1,29 @@
 //! Exactness against scikit-learn itself (opt-in: `CALICO_PYTHON_TESTS=1`).
 //!
-//! On first run it creates its own virtualenv in `target/py/sklearn` (numpy + scikit-learn from PyPI), then
-//! clusters several seeded clouds with both and requires identical core points, identical labels with
-//! [`BorderRule::SklearnOrder`] (ids included) and, with [`BorderRule::NearestCore`], identical noise and the
-//! same partition of the core points.
+//! On first run it creates its own virtualenv in `target/py/sklearn` (pinned numpy + scikit-learn from PyPI,
+//! through calico-testkit), then clusters several seeded clouds with both and requires identical core points,
+//! identical labels with [`BorderRule::SklearnOrder`] (ids included) and, with [`BorderRule::NearestCore`],
+//! identical noise and the same partition of the core points.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 use calico_cluster::synthetic::{SceneConfig, driving_scene};
 use calico_cluster::{BorderRule, Dbscan, DbscanParams, Dims, canonical_labels};
+use calico_testkit::{PythonEnv, python_tests_enabled};
 use rand::{Rng, SeedableRng};
 
-fn target_dir() -> PathBuf {
-    std::env::var_os("CARGO_TARGET_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target"))
-}
-
-fn venv_python() -> PathBuf {
-    let venv = target_dir().join("py/sklearn");
-    let python = venv.join("bin/python");
-    if !python.exists() {
-        let ok = Command::new("python3")
-            .args(["-m", "venv"])
-            .arg(&venv)
-            .status()
-            .unwrap()
-            .success();
-        assert!(ok, "python3 -m venv {} failed", venv.display());
-    }
-    let check = Command::new(&python)
-        .args(["-c", "import numpy, sklearn"])
-        .status()
-        .unwrap();
-    if !check.success() {
-        let ok = Command::new(&python)
-            .args(["-m", "pip", "install", "-q", "numpy", "scikit-learn"])
-            .status()
-            .unwrap();
-        assert!(ok.success(), "pip install numpy scikit-learn failed");
-    }
-    python
-}
+/// numpy and scikit-learn, pinned (with scipy, joblib and threadpoolctl, scikit-learn's own dependencies).
+const SKLEARN: PythonEnv = PythonEnv::new(
+    "sklearn",
+    &[
+        "numpy==2.4.6",
+        "scipy==1.17.1",
+        "joblib==1.6.0",
+        "threadpoolctl==3.8.0",
+        "scikit-learn==1.9.1",
+    ],
+);
 
 fn sklearn(
     python: &Path,
@@ -118,13 +99,10 @@ fn clouds() -> Vec<(&'static str, Vec<[f32; 3]>)> {
 
 #[test]
 fn identical_to_scikit_learn() {
-    if std::env::var("CALICO_PYTHON_TESTS").as_deref() != Ok("1") {
-        println!(
-            "skipped: set CALICO_PYTHON_TESTS=1 to compare with scikit-learn (creates target/py/sklearn)"
-        );
+    if !python_tests_enabled("compare with scikit-learn (creates target/py/sklearn)") {
         return;
     }
-    let python = venv_python();
+    let python = SKLEARN.python().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let mut compared = 0;
     for (name, pts) in clouds() {

@@ -17,9 +17,8 @@ use calico_models::camera::{CameraGeometry, CameraView, SampleGeometry};
 use calico_models::config::{BevFusionConfig, NUSCENES_CLASSES};
 use calico_models::heads::GtBox;
 use calico_models::lidar::OutGrid;
-use calico_pretrain::{IMAGENET_MEAN, IMAGENET_STD, derive_seed, warp_image};
+use calico_pretrain::{IMAGENET_MEAN, IMAGENET_STD, warp_image};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
-use rand::seq::SliceRandom;
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -274,13 +273,7 @@ pub struct TrainBatch {
 
 /// Batches per epoch (the last incomplete batch is dropped).
 pub fn steps_per_epoch(n: usize, batch_size: usize) -> Result<u64> {
-    let steps = n / batch_size.max(1);
-    if steps == 0 {
-        return Err(Error::InvalidArgument(format!(
-            "batch size {batch_size} is larger than the {n} labelled keyframes"
-        )));
-    }
-    Ok(steps as u64)
+    Ok(calico_train::steps_per_epoch(n, batch_size)?)
 }
 
 /// Total optimizer steps of a run of `cfg` on `n` labelled keyframes: the epochs, raised until
@@ -292,22 +285,14 @@ pub fn schedule_steps(cfg: &FinetuneConfig, n: usize) -> Result<(u64, u64)> {
     Ok((per_epoch, cfg.train.max_steps.map_or(full, |m| m.min(full))))
 }
 
-/// The keyframe order of `epoch`: a seeded permutation.
+/// The keyframe order of `epoch`: a seeded permutation ([`calico_train::epoch_order`]).
 pub fn epoch_order(seed: u64, epoch: u64, n: usize) -> Vec<usize> {
-    let mut order: Vec<usize> = (0..n).collect();
-    order.shuffle(&mut ChaCha8Rng::seed_from_u64(derive_seed(
-        seed,
-        &[0xF17E, epoch],
-    )));
-    order
+    calico_train::epoch_order(seed, &[0xF17E], epoch, n)
 }
 
-/// The generator of batch `index` of `epoch`.
+/// The generator of batch `index` of `epoch` ([`calico_train::batch_rng`]).
 pub fn batch_rng(seed: u64, epoch: u64, index: u64) -> ChaCha8Rng {
-    let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(seed, &[0xF17E, 0xBA7C]));
-    rng.set_stream(epoch);
-    rng.set_word_pos(u128::from(index) << 40);
-    rng
+    calico_train::batch_rng(seed, &[0xF17E, 0xBA7C], epoch, index)
 }
 
 /// Builds the batch of optimizer step `step` (a pure function of the config, the data and `step`).

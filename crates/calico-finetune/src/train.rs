@@ -2,12 +2,11 @@
 //! exact resume, the NaN guard, the loss plot, and the evaluation at the end.
 
 use std::path::{Path, PathBuf};
-use std::sync::mpsc::{Receiver, sync_channel};
 use std::time::Instant;
 
 use calico_models::model::BevFusionTargets;
 use calico_train::{
-    AdamW, CheckpointMeta, LoadedCheckpoint, MetricsLog, RngState, RunDir, Series, save_checkpoint,
+    AdamW, CheckpointMeta, LoadedCheckpoint, RngState, RunDir, StepOutcome, StepPlan, save_checkpoint,
 };
 use candle_core::Tensor;
 use serde::Serialize;
@@ -30,28 +29,8 @@ pub struct RunOptions {
     pub skip_eval: bool,
 }
 
-/// One line of `metrics.jsonl`.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct StepRecord {
-    /// Steps completed (this one included).
-    pub step: u64,
-    /// Steps of the whole run.
-    pub total_steps: u64,
-    /// Epoch of this step (0-based).
-    pub epoch: u64,
-    /// The loss.
-    pub loss: f64,
-    /// Learning rate used.
-    pub lr: f64,
-    /// Gradient L2 norm before clipping.
-    pub grad_norm: f64,
-    /// Keyframes per second of this step (data wait included).
-    pub frames_per_s: f64,
-    /// Seconds the step waited for its batch.
-    pub data_wait_s: f64,
-    /// Seconds of the step.
-    pub step_s: f64,
-}
+/// One line of `metrics.jsonl` (the common fields only).
+pub type StepRecord = calico_train::StepRecord<()>;
 
 /// What a run did.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -265,64 +244,30 @@ fn train_steps(
 ) -> Result<()> {
     let last = ctx.dir.checkpoint_path("last");
     let mut log = ctx.dir.metrics_log(Some(start))?;
-    std::thread::scope(|scope| -> Result<()> {
-        let receivers = spawn_workers(scope, ctx, start, stop);
-        for step in start..stop {
-            let wait = Instant::now();
-            let batch = receivers[((step - start) % receivers.len() as u64) as usize]
-                .recv()
-                .map_err(|_| Error::Loader("a worker stopped before delivering its batch".into()))??;
-            let data_wait_s = wait.elapsed().as_secs_f64();
-            let (loss, lr, grad_norm) = train_step(ctx, net, opt, &batch, step)?;
-            let step_s = wait.elapsed().as_secs_f64();
-            let rec = StepRecord {
-                step: step + 1,
-                total_steps: ctx.total,
-                epoch: batch.epoch,
-                loss,
-                lr,
-                grad_norm,
-                frames_per_s: batch.keyframes.len() as f64 / step_s.max(1e-9),
-                data_wait_s,
-                step_s,
-            };
-            log.append(&rec)?;
-            observer.step(&rec);
-            let done = step + 1;
-            if done % ctx.cfg.train.checkpoint_every_steps == 0 || done == stop {
-                save_checkpoint(&last, &net.varmap, Some(opt), &ctx.meta(done, loss))?;
-            }
-        }
-        Ok(())
-    })
-}
-
-/// One worker per `data.workers`; worker `w` builds batches `start + w, start + w + W, ...` into its own
-/// bounded channel and the trainer reads them round-robin, so batches arrive in step order.
-fn spawn_workers<'s, 'e: 's>(
-    scope: &'s std::thread::Scope<'s, 'e>,
-    ctx: &'e Ctx<'e>,
-    start: u64,
-    stop: u64,
-) -> Vec<Receiver<Result<TrainBatch>>> {
-    let workers = ctx.cfg.data.workers.max(1) as u64;
-    (0..workers)
-        .map(|w| {
-            let (tx, rx) = sync_channel(ctx.cfg.data.prefetch_batches.max(1));
-            scope.spawn(move || {
-                let mut step = start + w;
-                while step < stop {
-                    let batch = build_batch(ctx.data, ctx.cfg, step);
-                    let failed = batch.is_err();
-                    if tx.send(batch).is_err() || failed {
-                        break;
-                    }
-                    step += workers;
-                }
-            });
-            rx
-        })
-        .collect()
+    let plan = StepPlan {
+        start,
+        stop,
+        total: ctx.total,
+        workers: ctx.cfg.data.workers,
+        prefetch_batches: ctx.cfg.data.prefetch_batches,
+        checkpoint_every_steps: ctx.cfg.train.checkpoint_every_steps,
+    };
+    calico_train::run_steps(
+        &plan,
+        opt,
+        &mut log,
+        |step| build_batch(ctx.data, ctx.cfg, step),
+        |opt, step, batch| train_step(ctx, net, opt, batch, step),
+        |rec| observer.step(rec),
+        |opt, done, loss| {
+            Ok(save_checkpoint(
+                &last,
+                &net.varmap,
+                Some(opt),
+                &ctx.meta(done, loss),
+            )?)
+        },
+    )
 }
 
 fn train_step(
@@ -331,7 +276,7 @@ fn train_step(
     opt: &mut AdamW,
     batch: &TrainBatch,
     step: u64,
-) -> Result<(f64, f64, f64)> {
+) -> Result<StepOutcome<()>> {
     let out = net.forward(&batch.input, true)?;
     let map = match (&batch.map, &ctx.cfg.model.heads.map) {
         (Some(m), Some(h)) => {
@@ -347,20 +292,18 @@ fn train_step(
         map: map.as_ref(),
     };
     let loss = net.model.loss(&out, &targets)?.total;
-    let value = f64::from(loss.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()?);
-    if !value.is_finite() {
-        return Err(Error::NonFiniteLoss { step, value });
-    }
-    let grads = loss.backward()?;
     let lr = ctx.cfg.train.optim.lr * ctx.cfg.train.schedule.factor(step, ctx.total);
-    let stats = match opt.step(&grads, lr) {
-        Ok(s) => s,
-        Err(calico_train::Error::NonFiniteLoss { value, .. }) => {
-            return Err(Error::NonFiniteLoss { step, value });
-        }
-        Err(e) => return Err(e.into()),
-    };
-    Ok((value, stats.lr, stats.grad_norm))
+    let (loss, stats) = calico_train::backward_step(opt, &loss, lr, step).map_err(|e| match e {
+        calico_train::Error::NonFiniteLoss { step, value } => Error::NonFiniteLoss { step, value },
+        other => other.into(),
+    })?;
+    Ok(StepOutcome {
+        epoch: batch.epoch,
+        loss,
+        stats,
+        keyframes: batch.keyframes.len(),
+        extra: (),
+    })
 }
 
 /// Precise BN after the last step: the batches of steps `total..total + precise_bn_batches` (a pure function
@@ -377,22 +320,7 @@ fn recalibrate_bn(ctx: &Ctx, net: &Network) -> Result<()> {
 /// Restores weights, optimizer and data position from `last`; returns the step to continue from.
 fn restore(ctx: &Ctx, last: &Path, net: &Network, opt: &mut AdamW) -> Result<u64> {
     let ckpt = LoadedCheckpoint::read(last, &net.device)?;
-    let bad = |reason: String| Error::Run {
-        path: last.to_path_buf(),
-        reason,
-    };
-    let step = ckpt.meta.step;
-    if step > ctx.total {
-        return Err(bad(format!(
-            "checkpoint is at step {step} of a run of {} steps",
-            ctx.total
-        )));
-    }
-    if ckpt.meta.rng != ctx.meta(step, 0.0).rng {
-        return Err(bad(
-            "checkpoint data position does not match this config (seed or batch size changed)".into(),
-        ));
-    }
+    let step = ckpt.resume_step(ctx.total, |step| ctx.meta(step, 0.0).rng)?;
     ckpt.restore_model(&net.varmap)?;
     ckpt.restore_optimizer(opt)?;
     Ok(step)
@@ -400,28 +328,17 @@ fn restore(ctx: &Ctx, last: &Path, net: &Network, opt: &mut AdamW) -> Result<u64
 
 /// `loss.png`: every logged step, across resumes.
 fn plot_loss(ctx: &Ctx) -> Result<()> {
-    let series = [Series {
-        name: format!("{} loss", ctx.cfg.task.name()),
-        points: logged_losses(&ctx.dir.metrics_path())?,
-    }];
-    calico_train::plot_series(
-        &ctx.dir.path().join("loss.png"),
+    let name = format!("{} loss", ctx.cfg.task.name());
+    Ok(calico_train::plot_logged_loss(
+        &ctx.dir,
         "fine-tuning loss",
-        &series,
-        (800, 480),
-    )?;
-    Ok(())
+        &name,
+    )?)
 }
 
 /// `(step, loss)` of every line of a metrics log (empty when there is none).
 pub fn logged_losses(path: &Path) -> Result<Vec<(f64, f64)>> {
-    if !path.exists() {
-        return Ok(Vec::new());
-    }
-    Ok(MetricsLog::read_all(path)?
-        .iter()
-        .filter_map(|v| Some((v.get("step")?.as_f64()?, v.get("loss")?.as_f64()?)))
-        .collect())
+    Ok(calico_train::logged_losses(path)?)
 }
 
 /// Reads `summary.json` of a finished run folder, if there is one.

@@ -540,6 +540,60 @@ impl PretrainConfig {
         self.pooling.validate()?;
         self.loss.validate()?;
         self.camera.validate()?;
+        self.check_distillation_grids()
+    }
+
+    /// Distillation compares the camera BEV with the LiDAR teacher's: RAD pools both at the points' metric
+    /// coordinates, so the camera grid must cover the LiDAR grid; BEVDistill compares them cell by cell, so the
+    /// two must span the same area and the teacher's cells be an integer multiple of the camera's (it is
+    /// average-pooled down). Checked here, before any data is read, instead of at the first step.
+    fn check_distillation_grids(&self) -> Result<()> {
+        let stages = self.method.stages();
+        let dense = stages.contains(&Stage::BevDistill);
+        if !dense && !stages.contains(&Stage::Rad) {
+            return Ok(());
+        }
+        let lidar = self.lidar.out_grid()?;
+        let g = &self.camera.vtransform.grid;
+        let (lx, ly) = (lidar.x_range_m.map(f64::from), lidar.y_range_m.map(f64::from));
+        let tol = 1e-3;
+        let covers = g.x_bound_m[0] <= lx[0] + tol
+            && g.x_bound_m[1] >= lx[1] - tol
+            && g.y_bound_m[0] <= ly[0] + tol
+            && g.y_bound_m[1] >= ly[1] - tol;
+        let equal = [
+            g.x_bound_m[0] - lx[0],
+            g.x_bound_m[1] - lx[1],
+            g.y_bound_m[0] - ly[0],
+            g.y_bound_m[1] - ly[1],
+        ]
+        .iter()
+        .all(|d| d.abs() < tol);
+        if !covers || (dense && !equal) {
+            return Err(Error::InvalidArgument(format!(
+                "{}: the camera BEV grid (camera.vtransform.grid: x [{}, {}] y [{}, {}] m) must {} the LiDAR \
+                 encoder's grid (x [{}, {}] y [{}, {}] m)",
+                self.method.name(),
+                g.x_bound_m[0],
+                g.x_bound_m[1],
+                g.y_bound_m[0],
+                g.y_bound_m[1],
+                if dense { "equal" } else { "cover" },
+                lidar.x_range_m[0],
+                lidar.x_range_m[1],
+                lidar.y_range_m[0],
+                lidar.y_range_m[1],
+            )));
+        }
+        let (_, [nx, ny]) = self.camera.output_dims()?;
+        let (tx, ty) = (lidar.nx, lidar.ny);
+        if dense && !(tx % nx == 0 && ty % ny == 0 && tx / nx == ty / ny) {
+            return Err(Error::InvalidArgument(format!(
+                "{}: BEVDistill needs the LiDAR BEV ({tx}x{ty} cells) to be an integer multiple of the camera \
+                 BEV ({nx}x{ny} cells, camera.vtransform.grid and .downsample)",
+                self.method.name()
+            )));
+        }
         Ok(())
     }
 }
@@ -557,6 +611,42 @@ mod tests {
         assert_eq!("cuda:1".parse::<DeviceSpec>().unwrap(), DeviceSpec::Cuda(1));
         assert_eq!("cpu".parse::<DeviceSpec>().unwrap().to_string(), "cpu");
         assert!("tpu".parse::<DeviceSpec>().is_err());
+    }
+
+    #[test]
+    fn distillation_grids_are_checked_before_any_data_is_read() {
+        for preset in [PretrainConfig::tiny(), PretrainConfig::nuscenes()] {
+            preset.validate().unwrap();
+        }
+        let narrow = [
+            "camera.vtransform.grid.x_bound_m=[-25.6, 25.6, 0.8]",
+            "camera.vtransform.grid.y_bound_m=[-25.6, 25.6, 0.8]",
+        ];
+        for method in ["calico", "prc-bevdistill"] {
+            let m = format!("method={method}");
+            let err = PretrainConfig::tiny()
+                .with_overrides(&[m.as_str(), narrow[0], narrow[1]])
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains("must cover") || err.contains("must equal"), "{err}");
+        }
+        // LiDAR-only methods never look at the camera grid.
+        PretrainConfig::tiny()
+            .with_overrides(&["method=prc", narrow[0], narrow[1]])
+            .unwrap()
+            .validate()
+            .unwrap();
+        // BEVDistill pools the teacher down by an integer factor only: 128 LiDAR cells onto 48 camera cells is refused.
+        let odd = PretrainConfig::tiny()
+            .with_overrides(&[
+                "method=prc-bevdistill",
+                "camera.vtransform.grid.x_bound_m=[-51.2, 51.2, 2.1333333]",
+                "camera.vtransform.grid.y_bound_m=[-51.2, 51.2, 2.1333333]",
+                "camera.vtransform.downsample=1",
+            ])
+            .unwrap_err()
+            .to_string();
+        assert!(odd.contains("integer multiple"), "{odd}");
     }
 
     #[test]

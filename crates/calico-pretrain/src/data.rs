@@ -16,7 +16,6 @@ use calico_data::{
 };
 use calico_geometry::{BevAugmentation, Box3d};
 use calico_models::camera::{CameraGeometry, CameraView, SampleGeometry};
-use rand::seq::SliceRandom;
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -212,50 +211,20 @@ pub struct Batch {
     pub images: Option<ImageBatch>,
 }
 
-/// SplitMix64 mixing of a seed with tags: independent streams per `(stage, epoch, batch, ...)`.
-pub fn derive_seed(seed: u64, tags: &[u64]) -> u64 {
-    let mut h = seed ^ 0x5851_f42d_4c95_7f2d;
-    for &t in tags {
-        h = splitmix(h ^ splitmix(t.wrapping_add(0x9e37_79b9_7f4a_7c15)));
-    }
-    h
-}
-
-fn splitmix(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
-}
-
-/// The generator of batch `index` of `epoch` in `stage`: ChaCha8 keyed by the stage seed, stream = epoch,
-/// positioned at `index << 40` words. Checkpoints store its position, so a resumed run can check it.
+/// The generator of batch `index` of `epoch` in `stage` ([`calico_train::batch_rng`] on the stage's tag).
+/// Checkpoints store its position, so a resumed run can check it.
 pub fn batch_rng(seed: u64, stage: Stage, epoch: u64, index: u64) -> ChaCha8Rng {
-    let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(seed, &[stage.id()]));
-    rng.set_stream(epoch);
-    rng.set_word_pos(u128::from(index) << 40);
-    rng
+    calico_train::batch_rng(seed, &[stage.id()], epoch, index)
 }
 
-/// The keyframe order of `epoch`: a seeded permutation.
+/// The keyframe order of `epoch` in `stage`: a seeded permutation ([`calico_train::epoch_order`]).
 pub fn epoch_order(seed: u64, stage: Stage, epoch: u64, n: usize) -> Vec<usize> {
-    let mut order: Vec<usize> = (0..n).collect();
-    order.shuffle(&mut ChaCha8Rng::seed_from_u64(derive_seed(
-        seed,
-        &[stage.id(), 0xE90C, epoch],
-    )));
-    order
+    calico_train::epoch_order(seed, &[stage.id(), 0xE90C], epoch, n)
 }
 
 /// Batches per epoch (the last incomplete batch is dropped).
 pub fn steps_per_epoch(n_keyframes: usize, batch_size: usize) -> Result<u64> {
-    let steps = n_keyframes / batch_size.max(1);
-    if steps == 0 {
-        return Err(Error::InvalidArgument(format!(
-            "batch size {batch_size} is larger than the {n_keyframes} keyframes of the dataset"
-        )));
-    }
-    Ok(steps as u64)
+    Ok(calico_train::steps_per_epoch(n_keyframes, batch_size)?)
 }
 
 /// Builds the batch of optimizer step `step` of `stage` (a pure function of its arguments).

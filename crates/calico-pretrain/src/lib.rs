@@ -65,13 +65,15 @@ mod warp;
 
 pub use config::{DataConfig, DeviceSpec, HeadConfig, Method, Preset, PretrainConfig, Stage, StageConfig};
 pub use data::{
-    Batch, ImageBatch, Keyframe, PretrainData, SceneItem, View, batch_rng, build_batch, derive_seed,
-    epoch_order, steps_per_epoch,
+    Batch, ImageBatch, Keyframe, PretrainData, SceneItem, View, batch_rng, build_batch, epoch_order,
+    steps_per_epoch,
 };
 pub use error::{Error, Result};
 pub use pipeline::{RunSummary, ensure_synthetic_world, resume, run, synthetic_world_work};
 pub use regions::{CACHE_FORMAT, PoolCache, PoolReport, RegionCache, default_pooling, fnv1a64, pool_stored};
-pub use train::{LossTerms, Observer, RunOptions, Silent, StageOutcome, StageSummary, StepRecord};
+pub use train::{
+    LossTerms, Observer, RunOptions, Silent, StageFields, StageOutcome, StageSummary, StepRecord,
+};
 pub use warp::{IMAGENET_MEAN, IMAGENET_STD, warp_image};
 
 /// Threads candle's CPU kernels (and rayon) use: `RAYON_NUM_THREADS` when set, else every available core.

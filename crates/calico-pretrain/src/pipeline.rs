@@ -11,7 +11,7 @@ use crate::config::{PretrainConfig, Stage};
 use crate::data::{PretrainData, dataset_exists};
 use crate::error::{Error, Result, io_err};
 use crate::regions::PoolReport;
-use crate::train::{Observer, RunOptions, StageArgs, StageOutcome, StageSummary, logged_losses, run_stage};
+use crate::train::{Observer, RunOptions, StageArgs, StageOutcome, StageSummary, run_stage};
 
 /// What a run did.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -140,7 +140,7 @@ fn plot_run(run_dir: &Path, stages: &[StageSummary]) -> Result<()> {
     let mut offset = 0.0;
     let mut series = Vec::new();
     for s in stages {
-        let points: Vec<(f64, f64)> = logged_losses(&s.dir.join("metrics.jsonl"))?
+        let points: Vec<(f64, f64)> = calico_train::logged_losses(&s.dir.join("metrics.jsonl"))?
             .into_iter()
             .map(|(x, y)| (x + offset, y))
             .collect();

@@ -164,7 +164,7 @@ impl StageModel {
         teacher_ckpt: Option<&Path>,
     ) -> Result<Self> {
         let varmap = VarMap::new();
-        let seed = crate::data::derive_seed(cfg.seed, &[stage.id(), 0x1417]);
+        let seed = calico_train::derive_seed(cfg.seed, &[stage.id(), 0x1417]);
         let vb = seeded_var_builder(&varmap, seed, DType::F32, device);
         let lidar = if stage.is_distillation() {
             None

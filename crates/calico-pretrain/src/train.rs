@@ -1,11 +1,10 @@
 //! The stage loop: resume, prefetching data workers, the optimizer step, metrics, checkpoints, the NaN guard.
 
 use std::path::{Path, PathBuf};
-use std::sync::mpsc::{Receiver, sync_channel};
 use std::time::Instant;
 
 use calico_train::{
-    AdamW, CheckpointMeta, LoadedCheckpoint, MetricsLog, RngState, RunDir, Series, save_checkpoint,
+    AdamW, CheckpointMeta, LoadedCheckpoint, RngState, RunDir, StepOutcome, StepPlan, save_checkpoint,
 };
 use candle_core::Device;
 use serde::Serialize;
@@ -13,7 +12,6 @@ use serde::Serialize;
 use crate::config::{PretrainConfig, Stage};
 use crate::data::{Batch, PretrainData, batch_rng, build_batch, steps_per_epoch};
 use crate::error::{Error, Result};
-use crate::ops::scalar;
 use crate::stages::StageModel;
 
 /// What the caller wants besides the config.
@@ -39,33 +37,18 @@ pub struct LossTerms {
     pub rapc: Option<f64>,
 }
 
-/// One line of `metrics.jsonl`.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct StepRecord {
+/// The pre-training fields of a `metrics.jsonl` line (besides the common ones of [`calico_train::StepRecord`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct StageFields {
     /// Stage folder name.
     pub stage: &'static str,
-    /// Steps completed (this step included).
-    pub step: u64,
-    /// Steps of the whole stage.
-    pub total_steps: u64,
-    /// Epoch of this step (0-based).
-    pub epoch: u64,
-    /// The loss.
-    pub loss: f64,
-    /// The learning rate used.
-    pub lr: f64,
-    /// Gradient L2 norm before clipping.
-    pub grad_norm: f64,
-    /// Keyframes per second of this step (batch size / step wall time, data wait included).
-    pub frames_per_s: f64,
-    /// Seconds this step waited for its batch (0 when prefetching keeps up).
-    pub data_wait_s: f64,
-    /// Seconds of the step.
-    pub step_s: f64,
     /// Terms of the loss, where it has several.
     #[serde(flatten)]
     pub terms: LossTerms,
 }
+
+/// One line of a stage's `metrics.jsonl`.
+pub type StepRecord = calico_train::StepRecord<StageFields>;
 
 /// How a stage ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -199,32 +182,31 @@ pub(crate) fn run_stage(args: StageArgs, observer: &mut dyn Observer) -> Result<
     let mut log = ctx.dir.metrics_log(Some(start))?;
     observer.stage_started(stage, start, total);
     let stop = options.stop_at_step.map_or(total, |s| s.clamp(start, total));
+    let plan = StepPlan {
+        start,
+        stop,
+        total,
+        workers: cfg.data.workers,
+        prefetch_batches: cfg.data.prefetch_batches,
+        checkpoint_every_steps: scfg.checkpoint_every_steps,
+    };
     let t0 = Instant::now();
-    std::thread::scope(|scope| -> Result<()> {
-        let receivers = spawn_workers(scope, &ctx, start, stop);
-        for step in start..stop {
-            let wait = Instant::now();
-            let batch = receivers[((step - start) % receivers.len() as u64) as usize]
-                .recv()
-                .map_err(|_| Error::Loader("a worker stopped before delivering its batch".into()))??;
-            let data_wait_s = wait.elapsed().as_secs_f64();
-            let rec = train_step(&ctx, &model, &mut opt, &batch, step, options, &last)?;
-            let step_s = wait.elapsed().as_secs_f64();
-            let rec = StepRecord {
-                data_wait_s,
-                step_s,
-                frames_per_s: batch.scenes.len() as f64 / step_s.max(1e-9),
-                ..rec
-            };
-            log.append(&rec)?;
-            observer.step(&rec);
-            let done = step + 1;
-            if done % scfg.checkpoint_every_steps == 0 || done == stop {
-                save_checkpoint(&last, model.varmap(), Some(&opt), &ctx.meta(done, rec.loss))?;
-            }
-        }
-        Ok(())
-    })?;
+    calico_train::run_steps(
+        &plan,
+        &mut opt,
+        &mut log,
+        |step| build_batch(ctx.data, ctx.cfg, ctx.stage, step),
+        |opt, step, batch| train_step(&ctx, &model, opt, batch, step, options, &last),
+        |rec| observer.step(rec),
+        |opt, done, loss| {
+            Ok(save_checkpoint(
+                &last,
+                model.varmap(),
+                Some(opt),
+                &ctx.meta(done, loss),
+            )?)
+        },
+    )?;
     let wall_s = t0.elapsed().as_secs_f64();
     plot_stage(&ctx)?;
     let outcome = if stop == total {
@@ -290,49 +272,10 @@ fn restore(ctx: &Ctx, last: &Path, model: &StageModel, opt: &mut AdamW) -> Resul
             ctx.stage.name()
         )));
     }
-    let step = ckpt.meta.step;
-    if step > ctx.total {
-        return Err(bad(format!(
-            "checkpoint is at step {step} of a stage of {} steps",
-            ctx.total
-        )));
-    }
-    if ckpt.meta.rng != ctx.meta(step, 0.0).rng {
-        return Err(bad(
-            "checkpoint data position does not match this config (seed or batch size changed)".into(),
-        ));
-    }
+    let step = ckpt.resume_step(ctx.total, |step| ctx.meta(step, 0.0).rng)?;
     ckpt.restore_model(model.varmap())?;
     ckpt.restore_optimizer(opt)?;
     Ok(step)
-}
-
-/// One worker per `data.workers`, worker `w` building the batches `start + w, start + w + W, ...` into its own
-/// bounded channel; the trainer reads the channels round-robin, so batches arrive in step order.
-fn spawn_workers<'s, 'e: 's>(
-    scope: &'s std::thread::Scope<'s, 'e>,
-    ctx: &'e Ctx<'e>,
-    start: u64,
-    stop: u64,
-) -> Vec<Receiver<Result<Batch>>> {
-    let workers = ctx.cfg.data.workers.max(1) as u64;
-    (0..workers)
-        .map(|w| {
-            let (tx, rx) = sync_channel(ctx.cfg.data.prefetch_batches.max(1));
-            scope.spawn(move || {
-                let mut step = start + w;
-                while step < stop {
-                    let batch = build_batch(ctx.data, ctx.cfg, ctx.stage, step);
-                    let failed = batch.is_err();
-                    if tx.send(batch).is_err() || failed {
-                        break;
-                    }
-                    step += workers;
-                }
-            });
-            rx
-        })
-        .collect()
 }
 
 fn train_step(
@@ -343,69 +286,42 @@ fn train_step(
     step: u64,
     options: &RunOptions,
     last: &Path,
-) -> Result<StepRecord> {
-    let non_finite = |value: f64| Error::NonFiniteLoss {
-        stage: ctx.stage.name().to_string(),
-        step,
-        value,
-        checkpoint: last.exists().then(|| last.to_path_buf()),
-    };
+) -> Result<StepOutcome<StageFields>> {
     let (mut loss, terms) = model.loss(batch)?;
     if options.inject_nan_at_step == Some(step) {
         loss = (loss * f64::NAN)?;
     }
-    let value = scalar(&loss)?;
-    if !value.is_finite() {
-        return Err(non_finite(value));
-    }
-    let grads = loss.backward()?;
     let scfg = ctx.cfg.stage(ctx.stage);
     let lr = scfg.optim.lr * scfg.schedule.factor(step, ctx.total);
-    let stats = match opt.step(&grads, lr) {
-        Ok(s) => s,
-        Err(calico_train::Error::NonFiniteLoss { value, .. }) => return Err(non_finite(value)),
-        Err(e) => return Err(e.into()),
-    };
-    Ok(StepRecord {
-        stage: ctx.stage.name(),
-        step: step + 1,
-        total_steps: ctx.total,
+    let (value, stats) = calico_train::backward_step(opt, &loss, lr, step).map_err(|e| match e {
+        calico_train::Error::NonFiniteLoss { step, value } => Error::NonFiniteLoss {
+            stage: ctx.stage.name().to_string(),
+            step,
+            value,
+            checkpoint: last.exists().then(|| last.to_path_buf()),
+        },
+        other => other.into(),
+    })?;
+    Ok(StepOutcome {
         epoch: batch.epoch,
         loss: value,
-        lr: stats.lr,
-        grad_norm: stats.grad_norm,
-        frames_per_s: 0.0,
-        data_wait_s: 0.0,
-        step_s: 0.0,
-        terms,
+        stats,
+        keyframes: batch.scenes.len(),
+        extra: StageFields {
+            stage: ctx.stage.name(),
+            terms,
+        },
     })
 }
 
 /// The stage's loss curve (all logged steps, across resumes) as `loss.png`.
 fn plot_stage(ctx: &Ctx) -> Result<()> {
-    let points = logged_losses(&ctx.dir.metrics_path())?;
-    let series = [Series {
-        name: format!("{} loss", ctx.stage.name()),
-        points,
-    }];
-    calico_train::plot_series(
-        &ctx.dir.path().join("loss.png"),
-        ctx.stage.name(),
-        &series,
-        (800, 480),
-    )?;
-    Ok(())
-}
-
-/// `(step, loss)` of every line of a metrics log (empty when there is none).
-pub(crate) fn logged_losses(path: &Path) -> Result<Vec<(f64, f64)>> {
-    if !path.exists() {
-        return Ok(Vec::new());
-    }
-    Ok(MetricsLog::read_all(path)?
-        .iter()
-        .filter_map(|v| Some((v.get("step")?.as_f64()?, v.get("loss")?.as_f64()?)))
-        .collect())
+    let name = ctx.stage.name();
+    Ok(calico_train::plot_logged_loss(
+        &ctx.dir,
+        name,
+        &format!("{name} loss"),
+    )?)
 }
 
 fn summary(
@@ -416,7 +332,7 @@ fn summary(
     end: u64,
     wall_s: f64,
 ) -> Result<StageSummary> {
-    let losses = logged_losses(&ctx.dir.metrics_path())?;
+    let losses = calico_train::logged_losses(&ctx.dir.metrics_path())?;
     let frames = (end - start) as f64 * ctx.cfg.stage(ctx.stage).batch_size as f64;
     Ok(StageSummary {
         stage: ctx.stage.name(),

@@ -152,6 +152,28 @@ impl LoadedCheckpoint {
         })
     }
 
+    /// The step to resume from, after checking that it lies within a run of `total_steps` and that the stored
+    /// RNG position equals `expected(step)`, the data position of the resuming config at that step (a changed
+    /// seed or batch size is refused instead of silently continuing another data order).
+    pub fn resume_step(&self, total_steps: u64, expected: impl Fn(u64) -> RngState) -> Result<u64> {
+        let bad = |reason: String| Error::BadCheckpoint {
+            path: self.path.clone(),
+            reason,
+        };
+        let step = self.meta.step;
+        if step > total_steps {
+            return Err(bad(format!(
+                "checkpoint is at step {step} of a run of {total_steps} steps"
+            )));
+        }
+        if self.meta.rng != expected(step) {
+            return Err(bad(
+                "checkpoint data position does not match this config (seed or batch size changed)".into(),
+            ));
+        }
+        Ok(step)
+    }
+
     /// Copies the weights into `model`: every variable must be present with the same shape.
     pub fn restore_model(&self, model: &VarMap) -> Result<()> {
         self.restore_model_prefixed(model, "")

@@ -10,6 +10,9 @@
 //!   [`RngState`] of the run's `ChaCha8Rng` in one safetensors file, written with [`write_atomic`].
 //! - [`MetricsLog`]: an append-only JSON-lines log that drops lines past the checkpoint on resume.
 //! - [`plot_series`]: loss curves as PNG.
+//! - [`run_steps`] with [`StepPlan`]: the step loop every trainer shares (prefetching workers that deliver
+//!   batches in step order, a [`StepRecord`] per step, `last` checkpoints at a cadence), [`backward_step`]
+//!   (NaN guard, backward, AdamW), and the data order ([`epoch_order`], [`batch_rng`], [`derive_seed`]).
 //! - [`config`]: strict TOML for any serde run config: [`config::from_toml_str`], [`config::load`],
 //!   [`config::to_toml`] and dotted `key=value` overrides ([`config::with_overrides`]).
 //!
@@ -41,12 +44,18 @@ mod checkpoint;
 pub mod config;
 mod error;
 mod optim;
+mod order;
 mod plot;
 mod run;
+mod steps;
 
 pub use atomic::write_atomic;
 pub use checkpoint::{CheckpointMeta, LoadedCheckpoint, RngState, save_checkpoint};
 pub use error::{Error, Result};
 pub use optim::{AdamW, AdamWConfig, CosineSchedule, StepStats, named_vars};
+pub use order::{batch_rng, derive_seed, epoch_order, steps_per_epoch};
 pub use plot::{Series, plot_series, plot_series_with_axes};
 pub use run::{MetricsLog, RunDir, lock_run_folder};
+pub use steps::{
+    StepOutcome, StepPlan, StepRecord, backward_step, logged_losses, plot_logged_loss, run_steps,
+};
