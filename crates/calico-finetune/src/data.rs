@@ -13,11 +13,11 @@ use calico_data::nuscenes::{NuScenes, NuScenesSplit};
 use calico_data::{AnyDataset, ClassLabel, DatasetKind, DatasetSpec, LoadOptions, Sample, SceneDataset};
 use calico_geometry::camera::ImageAugmentationConfig;
 use calico_geometry::{BevAugmentation, BevGrid};
-use calico_models::camera::{CameraGeometry, CameraView, SampleGeometry};
 use calico_models::config::{BevFusionConfig, NUSCENES_CLASSES};
 use calico_models::heads::GtBox;
 use calico_models::lidar::OutGrid;
-use calico_pretrain::{IMAGENET_MEAN, IMAGENET_STD, warp_image};
+pub use calico_pretrain::ImageBatch;
+use calico_pretrain::{SampleImages, augment_images};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -230,19 +230,6 @@ impl<S: LabelSource> FinetuneData<S> {
     }
 }
 
-/// Camera images of a batch, normalised, with their geometry.
-#[derive(Debug, Clone)]
-pub struct ImageBatch {
-    /// `(b, n, 3, h, w)` row-major.
-    pub pixels: Vec<f32>,
-    /// Cameras per sample.
-    pub cameras: usize,
-    /// `[h, w]`.
-    pub size_hw: [usize; 2],
-    /// Calibration, image augmentation and BEV augmentation of every image.
-    pub geometry: CameraGeometry,
-}
-
 /// The model inputs of a batch (training or evaluation).
 #[derive(Debug, Clone)]
 pub struct InputBatch {
@@ -336,7 +323,7 @@ pub fn build_batch<S: LabelSource>(
         input: InputBatch {
             tokens,
             points,
-            images: stack_images(images)?,
+            images: ImageBatch::stack(images)?,
         },
         boxes,
         map,
@@ -505,13 +492,6 @@ pub fn map_target(
     Ok(out)
 }
 
-struct SampleImages {
-    pixels: Vec<f32>,
-    cameras: usize,
-    size_hw: [usize; 2],
-    geometry: SampleGeometry,
-}
-
 fn sample_images(
     sample: &Sample,
     image: &ImageAugmentationConfig,
@@ -524,56 +504,7 @@ fn sample_images(
             sample.token
         )));
     }
-    let [w, h] = image.final_size_wh_px.map(|v| v as usize);
-    let augs = sample
-        .cameras
-        .iter()
-        .map(|c| image.sample([c.image.width(), c.image.height()], rng))
-        .collect::<calico_geometry::Result<Vec<_>>>()?;
-    let mut pixels = vec![0f32; sample.cameras.len() * 3 * h * w];
-    pixels
-        .par_chunks_mut(3 * h * w)
-        .zip(sample.cameras.par_iter().zip(&augs))
-        .try_for_each(|(out, (cam, aug))| {
-            warp_image(&cam.image, aug, [w, h], IMAGENET_MEAN, IMAGENET_STD, out)
-        })?;
-    let views = sample
-        .cameras
-        .iter()
-        .zip(&augs)
-        .map(|(c, aug)| CameraView {
-            intrinsics: c.intrinsics,
-            lidar_from_camera: c.lidar_from_camera,
-            img_aug_from_image: aug.matrix4(),
-        })
-        .collect();
-    Ok(SampleImages {
-        pixels,
-        cameras: sample.cameras.len(),
-        size_hw: [h, w],
-        geometry: SampleGeometry::new(views, bev_aug),
-    })
-}
-
-fn stack_images(items: Vec<SampleImages>) -> Result<Option<ImageBatch>> {
-    let mut batch: Option<ImageBatch> = None;
-    for si in items {
-        let b = batch.get_or_insert_with(|| ImageBatch {
-            pixels: Vec::new(),
-            cameras: si.cameras,
-            size_hw: si.size_hw,
-            geometry: CameraGeometry { samples: Vec::new() },
-        });
-        if b.cameras != si.cameras {
-            return Err(Error::InvalidArgument(format!(
-                "samples of one batch have {} and {} cameras",
-                b.cameras, si.cameras
-            )));
-        }
-        b.pixels.extend_from_slice(&si.pixels);
-        b.geometry.samples.push(si.geometry);
-    }
-    Ok(batch)
+    augment_images(&sample.cameras, image, bev_aug, rng).map_err(Into::into)
 }
 
 /// The evaluation inputs of samples: no BEV augmentation, the test-time image resize / crop.
@@ -590,7 +521,7 @@ pub fn eval_input(samples: &[Sample], cfg: &FinetuneConfig) -> Result<InputBatch
                 .iter()
                 .map(|s| sample_images(s, &cfg.data.image_test, &id, &mut rng))
                 .collect::<Result<Vec<_>>>()?;
-            stack_images(items)?
+            ImageBatch::stack(items)?
         }
         None => None,
     };

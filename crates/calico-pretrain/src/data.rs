@@ -15,7 +15,6 @@ use calico_data::{
     AnyDataset, CameraFrame, DatasetKind, DatasetSpec, LoadOptions, SceneDataset, open_dataset,
 };
 use calico_geometry::{BevAugmentation, Box3d};
-use calico_models::camera::{CameraGeometry, CameraView, SampleGeometry};
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -23,7 +22,7 @@ use rayon::prelude::*;
 use crate::config::{PretrainConfig, Stage};
 use crate::error::{Error, Result};
 use crate::regions::{PoolReport, RegionCache, kept_ids};
-use crate::warp::{IMAGENET_MEAN, IMAGENET_STD, warp_image};
+use crate::warp::{ImageBatch, SampleImages, augment_images};
 
 /// One keyframe as the pre-training needs it.
 #[derive(Debug, Clone)]
@@ -185,19 +184,6 @@ pub struct SceneItem {
     pub boxes: Vec<BevBox>,
 }
 
-/// Normalised, augmented camera images of a batch and their geometry.
-#[derive(Debug, Clone)]
-pub struct ImageBatch {
-    /// `(b, n, 3, h, w)` row-major, ImageNet-normalised.
-    pub pixels: Vec<f32>,
-    /// Cameras per scene.
-    pub cameras: usize,
-    /// `[h, w]` of every image.
-    pub size_hw: [usize; 2],
-    /// Calibration, image augmentation and BEV augmentation of every image.
-    pub geometry: CameraGeometry,
-}
-
 /// One typed batch.
 #[derive(Debug, Clone)]
 pub struct Batch {
@@ -243,39 +229,18 @@ pub fn build_batch(data: &PretrainData, cfg: &PretrainConfig, stage: Stage, step
         .map(|(&i, &s)| build_scene(data, cfg, stage, i, s))
         .collect::<Result<_>>()?;
     let mut scenes = Vec::with_capacity(b);
-    let mut images: Option<ImageBatch> = None;
+    let mut images = Vec::new();
     for (scene, imgs) in items {
         scenes.push(scene);
-        if let Some(si) = imgs {
-            let batch = images.get_or_insert_with(|| ImageBatch {
-                pixels: Vec::new(),
-                cameras: si.cameras,
-                size_hw: si.size_hw,
-                geometry: CameraGeometry { samples: Vec::new() },
-            });
-            if batch.cameras != si.cameras {
-                return Err(Error::InvalidArgument(format!(
-                    "scenes of one batch have {} and {} cameras",
-                    batch.cameras, si.cameras
-                )));
-            }
-            batch.pixels.extend_from_slice(&si.pixels);
-            batch.geometry.samples.push(si.geometry);
-        }
+        images.extend(imgs);
     }
+    let images = ImageBatch::stack(images)?;
     Ok(Batch {
         epoch,
         index,
         scenes,
         images,
     })
-}
-
-struct SampleImages {
-    pixels: Vec<f32>,
-    cameras: usize,
-    size_hw: [usize; 2],
-    geometry: SampleGeometry,
 }
 
 fn build_scene(
@@ -404,32 +369,7 @@ fn scene_images(
             cfg.data.image.final_size_wh_px, cfg.camera.vtransform.image_size_hw_px
         )));
     }
-    let augs = cameras
-        .iter()
-        .map(|c| cfg.data.image.sample([c.image.width(), c.image.height()], rng))
-        .collect::<calico_geometry::Result<Vec<_>>>()?;
-    let mut pixels = vec![0f32; cameras.len() * 3 * h * w];
-    pixels
-        .par_chunks_mut(3 * h * w)
-        .zip(cameras.par_iter().zip(&augs))
-        .try_for_each(|(out, (cam, aug))| {
-            warp_image(&cam.image, aug, [w, h], IMAGENET_MEAN, IMAGENET_STD, out)
-        })?;
-    let views = cameras
-        .iter()
-        .zip(&augs)
-        .map(|(c, aug)| CameraView {
-            intrinsics: c.intrinsics,
-            lidar_from_camera: c.lidar_from_camera,
-            img_aug_from_image: aug.matrix4(),
-        })
-        .collect();
-    Ok(SampleImages {
-        pixels,
-        cameras: cameras.len(),
-        size_hw: [h, w],
-        geometry: SampleGeometry::new(views, bev_aug),
-    })
+    augment_images(cameras, &cfg.data.image, bev_aug, rng)
 }
 
 /// Whether a dataset of `kind` is at `root` (nuScenes: `root/<version>/sample.json`; Waymo: a `*.tfrecord`).

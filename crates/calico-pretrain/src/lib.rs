@@ -65,8 +65,7 @@ mod warp;
 
 pub use config::{DataConfig, DeviceSpec, HeadConfig, Method, Preset, PretrainConfig, Stage, StageConfig};
 pub use data::{
-    Batch, ImageBatch, Keyframe, PretrainData, SceneItem, View, batch_rng, build_batch, epoch_order,
-    steps_per_epoch,
+    Batch, Keyframe, PretrainData, SceneItem, View, batch_rng, build_batch, epoch_order, steps_per_epoch,
 };
 pub use error::{Error, Result};
 pub use pipeline::{RunSummary, ensure_synthetic_world, resume, run, synthetic_world_work};
@@ -74,7 +73,7 @@ pub use regions::{CACHE_FORMAT, PoolCache, PoolReport, RegionCache, default_pool
 pub use train::{
     LossTerms, Observer, RunOptions, Silent, StageFields, StageOutcome, StageSummary, StepRecord,
 };
-pub use warp::{IMAGENET_MEAN, IMAGENET_STD, warp_image};
+pub use warp::{IMAGENET_MEAN, IMAGENET_STD, ImageBatch, SampleImages, augment_images, warp_image};
 
 /// Threads candle's CPU kernels (and rayon) use: `RAYON_NUM_THREADS` when set, else every available core.
 pub fn compute_threads() -> usize {

@@ -7,10 +7,103 @@
 //! mapped by the matrix lands on the output pixel that shows it, which is what lets LSS undo the augmentation.
 //! Integer coordinates are pixel centres on both sides.
 
-use calico_geometry::camera::ImageAugmentation;
+use calico_data::CameraFrame;
+use calico_geometry::BevAugmentation;
+use calico_geometry::camera::{ImageAugmentation, ImageAugmentationConfig};
+use calico_models::camera::{CameraGeometry, CameraView, SampleGeometry};
 use image::RgbImage;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 
 use crate::error::{Error, Result};
+
+/// Normalised, augmented camera images of a batch and their geometry.
+#[derive(Debug, Clone)]
+pub struct ImageBatch {
+    /// `(b, n, 3, h, w)` row-major, ImageNet-normalised.
+    pub pixels: Vec<f32>,
+    /// Cameras per sample.
+    pub cameras: usize,
+    /// `[h, w]` of every image.
+    pub size_hw: [usize; 2],
+    /// Calibration, image augmentation and BEV augmentation of every image.
+    pub geometry: CameraGeometry,
+}
+
+impl ImageBatch {
+    /// Stacks the images of the samples of a batch (`None` for no samples); all must have as many cameras.
+    pub fn stack(items: impl IntoIterator<Item = SampleImages>) -> Result<Option<Self>> {
+        let mut batch: Option<ImageBatch> = None;
+        for si in items {
+            let b = batch.get_or_insert_with(|| ImageBatch {
+                pixels: Vec::new(),
+                cameras: si.cameras,
+                size_hw: si.size_hw,
+                geometry: CameraGeometry { samples: Vec::new() },
+            });
+            if b.cameras != si.cameras || b.size_hw != si.size_hw {
+                return Err(Error::InvalidArgument(format!(
+                    "samples of one batch have {} and {} cameras of {:?} and {:?} pixels",
+                    b.cameras, si.cameras, b.size_hw, si.size_hw
+                )));
+            }
+            b.pixels.extend_from_slice(&si.pixels);
+            b.geometry.samples.push(si.geometry);
+        }
+        Ok(batch)
+    }
+}
+
+/// The camera images of one sample, augmented and normalised, with the geometry LSS needs.
+#[derive(Debug, Clone)]
+pub struct SampleImages {
+    /// `(n, 3, h, w)` row-major, ImageNet-normalised.
+    pub pixels: Vec<f32>,
+    /// Cameras.
+    pub cameras: usize,
+    /// `[h, w]` of every image.
+    pub size_hw: [usize; 2],
+    /// Calibration, image augmentation and BEV augmentation of every image.
+    pub geometry: SampleGeometry,
+}
+
+/// Draws one image augmentation of `image` per camera (in camera order, from `rng`), warps and normalises every
+/// image on the rayon pool, and records each camera's calibration with its augmentation and the sample's
+/// BEV augmentation.
+pub fn augment_images(
+    cameras: &[CameraFrame],
+    image: &ImageAugmentationConfig,
+    bev_aug: &BevAugmentation,
+    rng: &mut ChaCha8Rng,
+) -> Result<SampleImages> {
+    let [w, h] = image.final_size_wh_px.map(|v| v as usize);
+    let augs = cameras
+        .iter()
+        .map(|c| image.sample([c.image.width(), c.image.height()], rng))
+        .collect::<calico_geometry::Result<Vec<_>>>()?;
+    let mut pixels = vec![0f32; cameras.len() * 3 * h * w];
+    pixels
+        .par_chunks_mut(3 * h * w)
+        .zip(cameras.par_iter().zip(&augs))
+        .try_for_each(|(out, (cam, aug))| {
+            warp_image(&cam.image, aug, [w, h], IMAGENET_MEAN, IMAGENET_STD, out)
+        })?;
+    let views = cameras
+        .iter()
+        .zip(&augs)
+        .map(|(c, aug)| CameraView {
+            intrinsics: c.intrinsics,
+            lidar_from_camera: c.lidar_from_camera,
+            img_aug_from_image: aug.matrix4(),
+        })
+        .collect();
+    Ok(SampleImages {
+        pixels,
+        cameras: cameras.len(),
+        size_hw: [h, w],
+        geometry: SampleGeometry::new(views, bev_aug),
+    })
+}
 
 /// ImageNet mean of the RGB channels (0..1 scale), BEVFusion's normalisation.
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
