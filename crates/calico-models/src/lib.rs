@@ -37,7 +37,8 @@
 //! every module has a test asserting that *every* variable receives a non-zero gradient. For CPU
 //! speed, every conv is one custom op (`im2col` + GEMM with its own GEMM + `col2im` backward,
 //! [`nn::Conv2d`]), batch norm + ReLU is one fused custom op with its own backward
-//! ([`nn::BatchNorm2d`]), and kernel = stride transposed convolutions run as a GEMM.
+//! ([`nn::BatchNorm2d`]), every conv + BN pair is one op with one backward
+//! ([`nn::Conv2d::forward_bn_t`]), and kernel = stride transposed convolutions run as a GEMM.
 //!
 //! # Example
 //!

@@ -270,7 +270,7 @@ impl LssTransform {
     pub fn downsample_bev(&self, bev: &Tensor, train: bool) -> Result<Tensor> {
         let mut bev = bev.clone();
         for (conv, bn) in &self.downsample {
-            bev = bn.forward_relu_t(&conv.forward(&bev)?, train)?;
+            bev = conv.forward_bn_t(&bev, bn, true, train)?;
         }
         Ok(bev)
     }

@@ -155,15 +155,10 @@ impl Block {
         let mut y = x.clone();
         let last = self.convs.len() - 1;
         for (i, (c, bn)) in self.convs.iter().enumerate() {
-            let z = c.forward(&y)?;
-            y = if i != last {
-                bn.forward_relu_t(&z, train)?
-            } else {
-                bn.forward_t(&z, train)?
-            };
+            y = c.forward_bn_t(&y, bn, i != last, train)?;
         }
         let identity = match &self.downsample {
-            Some((c, bn)) => bn.forward_t(&c.forward(x)?, train)?,
+            Some((c, bn)) => c.forward_bn_t(x, bn, false, train)?,
             None => x.clone(),
         };
         Ok((y + identity)?.relu()?)
@@ -216,7 +211,7 @@ impl ResNet {
     /// # Shapes
     /// `x: (b, 3, h, w)` -> one `(b, c_i, h / s_i, w / s_i)` per out index (`s_i = 4 * 2^i`).
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Vec<Tensor>> {
-        let x = self.bn1.forward_relu_t(&self.conv1.forward(x)?, train)?; // (b, w, h/2, w/2)
+        let x = self.conv1.forward_bn_t(x, &self.bn1, true, train)?; // (b, w, h/2, w/2)
         let mut x = max_pool2d(&x, 3, 2, 1)?; // (b, w, h/4, w/4)
         let mut outs = Vec::with_capacity(self.out_indices.len());
         for (i, stage) in self.stages.iter().enumerate() {

@@ -125,7 +125,7 @@ impl ConvModule2d {
     }
 
     pub(crate) fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.bn.forward_relu_t(&self.conv.forward(x)?, train)
+        self.conv.forward_bn_t(x, &self.bn, true, train)
     }
 }
 

@@ -42,7 +42,7 @@ impl ConvBnRelu {
     /// # Shapes
     /// - `x`: `(b, c_in, h, w)`; output `(b, c_out, h / stride, w / stride)`
     pub(crate) fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.bn.forward_relu_t(&self.conv.forward(x)?, train)
+        self.conv.forward_bn_t(x, &self.bn, true, train)
     }
 }
 
@@ -275,10 +275,12 @@ impl SecondFpn {
         let mut outs = Vec::with_capacity(xs.len());
         for (x, (resample, bn)) in xs.iter().zip(&self.branches) {
             let y = match resample {
-                Resample::Up { weight, s } => conv_transpose_k_eq_s(x, weight, *s)?,
-                Resample::Down(conv) => conv.forward(x)?,
+                Resample::Up { weight, s } => {
+                    bn.forward_relu_t(&conv_transpose_k_eq_s(x, weight, *s)?, train)?
+                }
+                Resample::Down(conv) => conv.forward_bn_t(x, bn, true, train)?,
             };
-            outs.push(bn.forward_relu_t(&y, train)?); // (b, c_out_i, h, w)
+            outs.push(y); // (b, c_out_i, h, w)
         }
         Ok(Tensor::cat(&outs, 1)?)
     }

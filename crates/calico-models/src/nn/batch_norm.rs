@@ -18,7 +18,9 @@ use candle_core::{DType, Tensor, Var};
 use candle_nn::{ModuleT, VarBuilder};
 use serde::{Deserialize, Serialize};
 
+use super::Conv2d;
 use super::batch_norm_op::{BatchNormOp, Stats};
+use super::conv_bn_op::ConvBnOp;
 use crate::{Error, Result};
 
 /// Batch-norm hyper-parameters.
@@ -175,6 +177,36 @@ impl BatchNorm2d {
             let y = self.inner.forward_t(x, train)?;
             return Ok(if relu { y.relu()? } else { y });
         }
+        let (op, stats) = self.op(train, relu)?;
+        let y = x.contiguous()?.apply_op3(&self.weight, &self.bias, op)?;
+        self.finish(&stats, train)?;
+        Ok(y)
+    }
+
+    /// `bn(conv(x))` [+ ReLU]: on the CPU (f32, a conv without bias, dilation 1, one group) one
+    /// fused op (`conv_bn_op.rs`) whose backward skips one full-size gradient accumulation;
+    /// otherwise the two layers in turn. Same results either way.
+    pub(crate) fn forward_conv_t(
+        &self,
+        conv: &Conv2d,
+        x: &Tensor,
+        train: bool,
+        relu: bool,
+    ) -> Result<Tensor> {
+        let geo = match conv.fused_geometry(x) {
+            Some(geo) if x.dtype() == DType::F32 && self.weight.dtype() == DType::F32 => geo,
+            _ => return self.forward_impl(&conv.forward(x)?, train, relu),
+        };
+        let (bn, stats) = self.op(train, relu)?;
+        let gb = Tensor::cat(&[&self.weight, &self.bias], 0)?;
+        let w = conv.inner().weight().contiguous()?;
+        let y = x.contiguous()?.apply_op3(&w, &gb, ConvBnOp::new(geo, bn))?;
+        self.finish(&stats, train)?;
+        Ok(y)
+    }
+
+    /// The fused op for this layer: batch statistics when `train`, else the running ones.
+    fn op(&self, train: bool, relu: bool) -> Result<(BatchNormOp, Arc<Mutex<Option<Stats>>>)> {
         let running = if train {
             None
         } else {
@@ -193,7 +225,11 @@ impl BatchNorm2d {
             running,
             stats: stats.clone(),
         };
-        let y = x.contiguous()?.apply_op3(&self.weight, &self.bias, op)?;
+        Ok((op, stats))
+    }
+
+    /// After a training forward of the fused op: the running-statistics update.
+    fn finish(&self, stats: &Mutex<Option<Stats>>, train: bool) -> Result<()> {
         if train {
             let st = stats
                 .lock()
@@ -202,7 +238,7 @@ impl BatchNorm2d {
                 .ok_or_else(|| Error::InvalidArgument("batch norm: forward produced no statistics".into()))?;
             self.update_running(&st)?;
         }
-        Ok(y)
+        Ok(())
     }
 
     /// Training-mode forward with tensor ops (devices without the fused op), updating the running

@@ -15,6 +15,9 @@ use std::sync::{Arc, Mutex};
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::gemm::in_pool;
+use super::simd;
+
 /// Per-channel batch statistics of the last forward.
 #[derive(Debug, Clone)]
 pub(crate) struct Stats {
@@ -133,64 +136,13 @@ fn for_each_run(out: &mut [f32], c: usize, s: usize, f: impl Fn(usize, usize, &m
     }
 }
 
-/// Lanes of the f64 accumulators (one AVX-512 register), so the sums vectorise.
-const LANES: usize = 8;
-
-/// `[Σ (x − k), Σ (x − k)²]` over a slice, in f64 lanes.
-#[inline]
-fn shifted_sums(x: &[f32], k: f64) -> [f64; 2] {
-    let (mut s, mut q) = ([0f64; LANES], [0f64; LANES]);
-    let chunks = x.chunks_exact(LANES);
-    let tail = chunks.remainder();
-    for ch in chunks {
-        for l in 0..LANES {
-            let d = ch[l] as f64 - k;
-            s[l] += d;
-            q[l] += d * d;
-        }
-    }
-    let mut out = [s.iter().sum::<f64>(), q.iter().sum::<f64>()];
-    for &v in tail {
-        let d = v as f64 - k;
-        out[0] += d;
-        out[1] += d * d;
-    }
-    out
-}
-
-/// `[Σ g', Σ g'·(x − mean)]` over slices, with `g' = g` masked by `y > 0` when `relu`.
-#[inline]
-fn grad_sums(g: &[f32], x: &[f32], y: &[f32], mean: f32, relu: bool) -> [f64; 2] {
-    let (mut s, mut q) = ([0f64; LANES], [0f64; LANES]);
-    let n = g.len().min(x.len()).min(y.len());
-    let (g, x, y) = (&g[..n], &x[..n], &y[..n]);
-    let full = n / LANES * LANES;
-    let masked = |gi: f32, yi: f32| if relu && yi <= 0.0 { 0.0 } else { gi };
-    for ((gc, xc), yc) in g[..full]
-        .chunks_exact(LANES)
-        .zip(x[..full].chunks_exact(LANES))
-        .zip(y[..full].chunks_exact(LANES))
-    {
-        for l in 0..LANES {
-            let gi = masked(gc[l], yc[l]);
-            s[l] += gi as f64;
-            q[l] += (gi * (xc[l] - mean)) as f64;
-        }
-    }
-    let mut out = [s.iter().sum::<f64>(), q.iter().sum::<f64>()];
-    for i in full..n {
-        let gi = masked(g[i], y[i]);
-        out[0] += gi as f64;
-        out[1] += (gi * (x[i] - mean)) as f64;
-    }
-    out
-}
-
 impl BatchNormOp {
     /// Mean and biased variance per channel (f64, shifted by each channel's first value).
     fn batch_stats(x: &[f32], b: usize, c: usize, s: usize) -> (Vec<f64>, Vec<f64>) {
         let n = (b * s) as f64;
-        let sums = channel_sums(b, c, s, |ch, lo, hi| shifted_sums(&x[lo..hi], x[ch * s] as f64));
+        let sums = channel_sums(b, c, s, |ch, lo, hi| {
+            simd::shifted_sums(&x[lo..hi], x[ch * s] as f64)
+        });
         let mean = (0..c).map(|ch| x[ch * s] as f64 + sums[ch][0] / n).collect();
         let var = sums
             .iter()
@@ -198,24 +150,27 @@ impl BatchNormOp {
             .collect();
         (mean, var)
     }
-}
 
-impl CustomOp3 for BatchNormOp {
-    fn name(&self) -> &'static str {
-        "calico-batch-norm"
+    /// Normalises `x` of `shape` (`(b, c, ..)`, contiguous) with `w`, `bias` (`(c,)` each) and
+    /// records the statistics the backward needs in `self.stats`.
+    pub(crate) fn forward_f32(
+        &self,
+        x: &[f32],
+        shape: &Shape,
+        w: &[f32],
+        bias: &[f32],
+    ) -> candle_core::Result<Vec<f32>> {
+        in_pool(|| self.forward_here(x, shape, w, bias))
     }
 
-    fn cpu_fwd(
+    fn forward_here(
         &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (x, w, bias) = (slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?);
-        let (b, c, s) = bcs(l1.shape())?;
+        x: &[f32],
+        shape: &Shape,
+        w: &[f32],
+        bias: &[f32],
+    ) -> candle_core::Result<Vec<f32>> {
+        let (b, c, s) = bcs(shape)?;
         let train = self.running.is_none();
         if w.len() != c || bias.len() != c || (train && b * s < 2) {
             candle_core::bail!(
@@ -238,12 +193,8 @@ impl CustomOp3 for BatchNormOp {
         let mut y = vec![0f32; x.len()];
         let relu = self.relu;
         for_each_run(&mut y, c, s, |ch, lo, out| {
-            let (k, t) = (scale[ch], shift[ch]);
             let len = out.len();
-            for (o, &v) in out.iter_mut().zip(&x[lo..lo + len]) {
-                let z = v * k + t;
-                *o = if relu { z.max(0.0) } else { z };
-            }
+            simd::scale_shift(out, &x[lo..lo + len], scale[ch], shift[ch], relu);
         });
         let mut st = self
             .stats
@@ -256,17 +207,19 @@ impl CustomOp3 for BatchNormOp {
             count: b * s,
             gamma: w.to_vec(),
         });
-        Ok((CpuStorage::F32(y), l1.shape().clone()))
+        Ok(y)
     }
+}
 
-    fn bwd(
+impl BatchNormOp {
+    /// The backward of the last forward as one flat `[dx, dγ, dβ]` tensor, for the output gradient
+    /// `grad`, the op's input `x` and its output `res`.
+    pub(crate) fn backward_flat(
         &self,
         x: &Tensor,
-        w: &Tensor,
-        _b: &Tensor,
         res: &Tensor,
         grad: &Tensor,
-    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    ) -> candle_core::Result<Tensor> {
         let stats = self
             .stats
             .lock()
@@ -278,11 +231,41 @@ impl CustomOp3 for BatchNormOp {
             relu: self.relu,
             train: self.running.is_none(),
         };
+        grad.contiguous()?
+            .apply_op3_no_bwd(&x.contiguous()?, &res.contiguous()?, &op)
+    }
+}
+
+impl CustomOp3 for BatchNormOp {
+    fn name(&self) -> &'static str {
+        "calico-batch-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (x, w, bias) = (slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?);
+        let y = self.forward_f32(x, l1.shape(), w, bias)?;
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let n = x.elem_count();
         let c = w.elem_count();
-        let g = grad
-            .contiguous()?
-            .apply_op3_no_bwd(&x.contiguous()?, &res.contiguous()?, &op)?;
+        let g = self.backward_flat(x, res, grad)?;
         let dx = g.narrow(0, 0, n)?.reshape(x.shape())?;
         let dw = g.narrow(0, n, c)?;
         let db = g.narrow(0, n + c, c)?;
@@ -313,19 +296,34 @@ impl CustomOp3 for BatchNormGrad {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (g, x, y) = (slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?);
         let (b, c, s) = bcs(l2.shape())?;
+        let out = in_pool(|| self.run(g, x, y, (b, c, s)))?;
+        Ok((CpuStorage::F32(out), Shape::from(x.len() + 2 * c)))
+    }
+}
+
+impl BatchNormGrad {
+    /// `[dx, dγ, dβ]` for contiguous `g`, `x`, `y` of `(b, c, s)`.
+    fn run(
+        &self,
+        g: &[f32],
+        x: &[f32],
+        y: &[f32],
+        (b, c, s): (usize, usize, usize),
+    ) -> candle_core::Result<Vec<f32>> {
         let st = &self.stats;
         if g.len() != x.len() || y.len() != x.len() || st.mean.len() != c || st.gamma.len() != c {
             candle_core::bail!(
-                "batch norm backward: shapes {:?} {:?} {:?}",
-                l1.shape(),
-                l2.shape(),
-                l3.shape()
+                "batch norm backward: {} gradients, {} inputs, {} outputs, {} statistics for {c} channels",
+                g.len(),
+                x.len(),
+                y.len(),
+                st.mean.len()
             );
         }
         let relu = self.relu;
         let mean32: Vec<f32> = st.mean.iter().map(|&m| m as f32).collect();
         let sums = channel_sums(b, c, s, |ch, lo, hi| {
-            let v = grad_sums(&g[lo..hi], &x[lo..hi], &y[lo..hi], mean32[ch], relu);
+            let v = simd::grad_sums(&g[lo..hi], &x[lo..hi], &y[lo..hi], mean32[ch], relu);
             [v[0], v[1] * st.invstd[ch]]
         });
         let n = st.count as f64;
@@ -344,18 +342,14 @@ impl CustomOp3 for BatchNormGrad {
         let mut out = vec![0f32; x.len() + 2 * c];
         let (dx, rest) = out.split_at_mut(x.len());
         for_each_run(dx, c, s, |ch, lo, run| {
-            let [k, mg, a, m] = coef[ch];
             let len = run.len();
             let (gs, xs, ys) = (&g[lo..lo + len], &x[lo..lo + len], &y[lo..lo + len]);
-            for (((d, &gi), &xi), &yi) in run.iter_mut().zip(gs).zip(xs).zip(ys) {
-                let gi = if relu && yi <= 0.0 { 0.0 } else { gi };
-                *d = k * (gi - mg - (xi - m) * a);
-            }
+            simd::bn_input_grad(run, gs, xs, ys, coef[ch], relu);
         });
         for ch in 0..c {
             rest[ch] = sums[ch][1] as f32;
             rest[c + ch] = sums[ch][0] as f32;
         }
-        Ok((CpuStorage::F32(out), Shape::from(x.len() + 2 * c)))
+        Ok(out)
     }
 }

@@ -12,7 +12,7 @@
 use candle_core::{DType, Module, Tensor};
 use candle_nn::{Conv2dConfig, VarBuilder};
 
-use super::conv_op::conv2d_gemm;
+use super::conv_op::{ConvGeom, conv2d_gemm};
 use super::{BatchNorm2d, BatchNormConfig};
 use crate::Result;
 
@@ -104,6 +104,34 @@ impl Conv2d {
         self.forward_candle(x)
     }
 
+    /// `bn(conv(x))`, with the ReLU when `relu`: on the CPU one fused conv + batch-norm op (the
+    /// same results as [`Conv2d::forward`] then [`BatchNorm2d::forward_t`] / `forward_relu_t`, with
+    /// one full-size gradient accumulation less in backward; see `conv_bn_op.rs`).
+    ///
+    /// # Shapes
+    /// `x: (b, c_in, h, w)` -> `(b, c_out, h', w')`
+    pub fn forward_bn_t(&self, x: &Tensor, bn: &BatchNorm2d, relu: bool, train: bool) -> Result<Tensor> {
+        bn.forward_conv_t(self, x, train, relu)
+    }
+
+    /// The geometry of the fused CPU path, or `None` where `forward` takes candle's path (off the
+    /// CPU, dilated or grouped) or the conv has a bias (not part of the fused conv + BN op).
+    pub(crate) fn fused_geometry(&self, x: &Tensor) -> Option<ConvGeom> {
+        let cfg = self.inner.config();
+        let (_, _, kh, kw) = self.inner.weight().dims4().ok()?;
+        let fast = x.device().is_cpu()
+            && x.rank() == 4
+            && cfg.dilation == 1
+            && cfg.groups == 1
+            && self.inner.bias().is_none();
+        fast.then_some(ConvGeom {
+            kh,
+            kw,
+            stride: cfg.stride,
+            padding: cfg.padding,
+        })
+    }
+
     /// candle's conv2d path (with the parity fix); used off the CPU and for dilated/grouped convs.
     pub fn forward_candle(&self, x: &Tensor) -> Result<Tensor> {
         let cfg = self.inner.config();
@@ -149,7 +177,6 @@ impl ConvModule {
     /// # Shapes
     /// `x: (b, c_in, h, w)` -> `(b, c_out, h', w')`
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let y = self.conv.forward(x)?;
-        self.bn.forward_relu_t(&y, train)
+        self.conv.forward_bn_t(x, &self.bn, true, train)
     }
 }

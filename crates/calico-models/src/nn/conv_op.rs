@@ -14,7 +14,7 @@
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::gemm::{MatRef, Real, matmul};
+use super::gemm::{MatRef, Real, in_pool, matmul};
 
 /// Geometry of a conv window (dilation 1, one group).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -27,14 +27,14 @@ pub(crate) struct ConvGeom {
 
 /// Sizes of one convolution.
 #[derive(Debug, Clone, Copy)]
-struct Dims {
-    b: usize,
-    c: usize,
-    h: usize,
-    w: usize,
-    co: usize,
-    oh: usize,
-    ow: usize,
+pub(super) struct Dims {
+    pub(super) b: usize,
+    pub(super) c: usize,
+    pub(super) h: usize,
+    pub(super) w: usize,
+    pub(super) co: usize,
+    pub(super) oh: usize,
+    pub(super) ow: usize,
 }
 
 impl Dims {
@@ -70,7 +70,7 @@ impl ConvGeom {
         self.kh == 1 && self.kw == 1 && self.stride == 1 && self.padding == 0
     }
 
-    fn dims(&self, x: &Shape, w: &Shape) -> candle_core::Result<Dims> {
+    pub(super) fn dims(&self, x: &Shape, w: &Shape) -> candle_core::Result<Dims> {
         let (b, c, h, wd) = x.dims4()?;
         let (co, ci, kh, kw) = w.dims4()?;
         if ci != c || kh != self.kh || kw != self.kw {
@@ -171,7 +171,7 @@ impl ConvGeom {
                                 let (lo, hi) = self.stride1_span(kx, d.w, ow);
                                 if lo < hi {
                                     let dst = &mut dst[lo + kx - self.padding..hi + kx - self.padding];
-                                    dst.iter_mut().zip(&src[lo..hi]).for_each(|(a, &v)| *a += v);
+                                    T::add_assign_slice(dst, &src[lo..hi]);
                                 }
                             } else {
                                 for (ox, &v) in src.iter().enumerate() {
@@ -206,8 +206,18 @@ impl ConvGeom {
         }
     }
 
-    /// `y = conv(x, w) [+ bias]` for contiguous slices.
-    fn forward<T: Real>(
+    /// `y = conv(x, w) [+ bias]` for contiguous slices (on the rayon pool, see [`in_pool`]).
+    pub(super) fn forward<T: Real>(
+        &self,
+        x: &[T],
+        w: &[T],
+        bias: Option<&[T]>,
+        d: &Dims,
+    ) -> candle_core::Result<Vec<T>> {
+        in_pool(|| self.forward_here(x, w, bias, d))
+    }
+
+    fn forward_here<T: Real>(
         &self,
         x: &[T],
         w: &[T],
@@ -250,8 +260,18 @@ impl ConvGeom {
         Ok(y)
     }
 
-    /// `dW (c_out, K)` followed by `db (c_out)` when `with_bias`.
+    /// `dW (c_out, K)` followed by `db (c_out)` when `with_bias` (on the rayon pool).
     fn grad_weight<T: Real>(
+        &self,
+        x: &[T],
+        gy: &[T],
+        d: &Dims,
+        with_bias: bool,
+    ) -> candle_core::Result<Vec<T>> {
+        in_pool(|| self.grad_weight_here(x, gy, d, with_bias))
+    }
+
+    fn grad_weight_here<T: Real>(
         &self,
         x: &[T],
         gy: &[T],
@@ -293,8 +313,12 @@ impl ConvGeom {
         Ok(out)
     }
 
-    /// `dx = col2im(Wᵀ · gy_b)` per image and tile.
+    /// `dx = col2im(Wᵀ · gy_b)` per image and tile (on the rayon pool).
     fn grad_input<T: Real>(&self, gy: &[T], w: &[T], d: &Dims) -> candle_core::Result<Vec<T>> {
+        in_pool(|| self.grad_input_here(gy, w, d))
+    }
+
+    fn grad_input_here<T: Real>(&self, gy: &[T], w: &[T], d: &Dims) -> candle_core::Result<Vec<T>> {
         let (k, n, plane) = (d.k(self), d.n(), d.c * d.h * d.w);
         let mut dx = vec![T::zero(); d.b * plane];
         let wt = MatRef::transposed(w, k);
@@ -325,7 +349,7 @@ impl ConvGeom {
 /// Target size of one tile's column matrix, in elements (2 MB of f32).
 const TILE_ELEMS: usize = 1 << 19;
 
-fn slice<'a, T: Real>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [T]> {
+pub(super) fn slice<'a, T: Real>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [T]> {
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
         None => candle_core::bail!("conv: {what} must be contiguous"),
@@ -379,23 +403,8 @@ impl CustomOp2 for Conv2dOp {
         _res: &Tensor,
         gy: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let gy = gy.contiguous()?;
-        let dx = gy.apply_op2_no_bwd(
-            w,
-            &GradInput {
-                geo: self.0,
-                x: x.shape().clone(),
-            },
-        )?;
-        let dw = x.apply_op2_no_bwd(
-            &gy,
-            &GradWeight {
-                geo: self.0,
-                w: w.shape().clone(),
-                bias: false,
-            },
-        )?;
-        Ok((Some(dx), Some(dw.reshape(w.shape())?)))
+        let (dx, dw) = conv_grads(self.0, x, w, gy)?;
+        Ok((Some(dx), Some(dw)))
     }
 }
 
@@ -455,6 +464,32 @@ impl CustomOp3 for Conv2dOp {
         let db = g.narrow(0, nw, g.elem_count() - nw)?;
         Ok((Some(dx), Some(dw), Some(db)))
     }
+}
+
+/// `(dx, dW)` of a conv without bias for the output gradient `gy`: the two backward ops.
+pub(super) fn conv_grads(
+    geo: ConvGeom,
+    x: &Tensor,
+    w: &Tensor,
+    gy: &Tensor,
+) -> candle_core::Result<(Tensor, Tensor)> {
+    let gy = gy.contiguous()?;
+    let dx = gy.apply_op2_no_bwd(
+        w,
+        &GradInput {
+            geo,
+            x: x.shape().clone(),
+        },
+    )?;
+    let dw = x.apply_op2_no_bwd(
+        &gy,
+        &GradWeight {
+            geo,
+            w: w.shape().clone(),
+            bias: false,
+        },
+    )?;
+    Ok((dx, dw.reshape(w.shape())?))
 }
 
 /// `(x, gy)` -> flat `[dW, db?]`.

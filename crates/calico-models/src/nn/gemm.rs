@@ -1,7 +1,8 @@
 //! A bounds-checked wrapper of the `gemm` crate (the GEMM candle itself uses) for the CPU kernels.
 //!
 //! `gemm::gemm` takes raw pointers and element strides; [`matmul`] checks that every element the
-//! strides address lies inside the slices, then calls it. This is the only `unsafe` of the crate.
+//! strides address lies inside the slices, then calls it. Together with the calls of the
+//! run-time-detected kernel versions in `simd.rs`, this is the only `unsafe` of the crate.
 
 use candle_core::WithDType;
 
@@ -47,10 +48,13 @@ pub(crate) trait Real: WithDType + Send + Sync + 'static {
     /// scattered afterwards) do not allocate and page-fault a fresh buffer per call; a nested call
     /// gets a temporary buffer instead.
     fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [Self]) -> R) -> R;
+
+    /// `dst += src`, element by element (the run-time dispatched kernel of `simd.rs`).
+    fn add_assign_slice(dst: &mut [Self], src: &[Self]);
 }
 
 macro_rules! real {
-    ($t:ty, $cell:ident) => {
+    ($t:ty, $cell:ident, $add:path) => {
         thread_local! {
             static $cell: std::cell::RefCell<Vec<$t>> = const { std::cell::RefCell::new(Vec::new()) };
         }
@@ -66,11 +70,27 @@ macro_rules! real {
                     Err(_) => f(&mut vec![0.0; len]),
                 })
             }
+
+            fn add_assign_slice(dst: &mut [Self], src: &[Self]) {
+                $add(dst, src)
+            }
         }
     };
 }
-real!(f32, SCRATCH_F32);
-real!(f64, SCRATCH_F64);
+real!(f32, SCRATCH_F32, super::simd::add_assign_f32);
+real!(f64, SCRATCH_F64, super::simd::add_assign_f64);
+
+/// Runs `f` on a thread of the rayon pool: an op called from outside the pool (the training loop's
+/// thread) hands its work over once, instead of once per parallel loop inside it (each hand-off is
+/// a wake-up of a sleeping worker and a sleep of the caller: two context switches). Called on a pool
+/// thread, `f` runs right there. Work split and results are the same either way.
+pub(crate) fn in_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    if rayon::current_thread_index().is_some() {
+        f()
+    } else {
+        rayon::scope(|_| f())
+    }
+}
 
 /// Rayon parallelism for the GEMM when the pool has more than one thread and the product is
 /// large enough to split.

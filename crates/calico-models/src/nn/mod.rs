@@ -21,6 +21,9 @@
 //!   crate with its AVX-512 kernels, bias fused) and a backward of two GEMMs + `col2im` (faster than
 //!   candle's tiled conv and direct-loop `conv_transpose2d` gradient, and free of candle's
 //!   strided-conv backward bug on mixed-parity sizes). Used by every module of the crate.
+//! * [`Conv2d::forward_bn_t`]: conv (no bias) + batch norm [+ ReLU] as one CPU op with one backward
+//!   (one full-size gradient accumulation less per block than the two ops); every conv + BN pair
+//!   of the crate goes through it.
 //! * [`ConvModule`]: mmcv's conv + BN + ReLU block, with mmcv's parameter names.
 //! * `conv_transpose_k_eq_s` (crate-private): SECONDFPN's kernel = stride transposed conv as one GEMM
 //!   and a pixel shuffle, one op with its own backward.
@@ -29,6 +32,7 @@
 mod batch_norm;
 mod batch_norm_op;
 mod conv;
+mod conv_bn_op;
 mod conv_op;
 mod conv_transpose;
 mod drop_path;
@@ -39,6 +43,7 @@ mod grid_resample;
 mod layer_norm;
 mod pool;
 mod rowwise;
+mod simd;
 mod softmax;
 mod upsample;
 
