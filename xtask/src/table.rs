@@ -27,6 +27,9 @@ pub struct Args {
     /// Label fractions in percent, comma-separated (`5,10,20`).
     #[arg(long, value_delimiter = ',')]
     fractions: Option<Vec<f64>>,
+    /// Tasks, comma-separated (`det,seg`; default both), e.g. `--tasks det` with a longer detection budget.
+    #[arg(long, value_delimiter = ',')]
+    tasks: Option<Vec<calico_finetune::Task>>,
     /// Table folder (default `runs/table`, or `runs/table-quick`).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -70,9 +73,8 @@ impl TableObserver for Log {
     }
 }
 
-/// Runs `cargo xtask table`.
-pub fn run(args: Args) -> anyhow::Result<()> {
-    let root = crate::util::project_root();
+/// The table config the flags describe (the preset, then seeds, fractions, tasks and overrides), validated.
+fn table_config(args: &Args) -> anyhow::Result<TableConfig> {
     let mut cfg = if args.quick {
         TableConfig::quick()
     } else {
@@ -84,9 +86,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(f) = &args.fractions {
         cfg.fractions = f.iter().map(|p| p / 100.0).collect();
     }
+    if let Some(t) = &args.tasks {
+        cfg.tasks = t.clone();
+    }
     cfg.finetune_overrides.extend(args.set_finetune.iter().cloned());
     cfg.pretrain_overrides.extend(args.set_pretrain.iter().cloned());
     cfg.validate()?;
+    Ok(cfg)
+}
+
+/// Runs `cargo xtask table`.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let root = crate::util::project_root();
+    let cfg = table_config(&args)?;
     if args.print_config {
         print!("{}", cfg.to_toml()?);
         return Ok(());
@@ -133,4 +145,49 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         out.join("table_miou.png").display()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use calico_finetune::Task;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: Args,
+    }
+
+    fn config(flags: &[&str]) -> anyhow::Result<TableConfig> {
+        let cli = Cli::try_parse_from(std::iter::once("table").chain(flags.iter().copied()))?;
+        table_config(&cli.args)
+    }
+
+    #[test]
+    fn flags_pick_tasks_fractions_seeds_and_extend_the_overrides() {
+        let cfg = config(&[
+            "--tasks",
+            "det",
+            "--fractions",
+            "5",
+            "--seeds",
+            "2",
+            "--set-finetune",
+            "train.max_steps=600",
+        ])
+        .unwrap();
+        assert_eq!(cfg.tasks, vec![Task::Detection]);
+        assert_eq!(
+            (cfg.fractions.clone(), cfg.seeds.clone()),
+            (vec![0.05], vec![0, 1])
+        );
+        assert_eq!(
+            cfg.finetune_overrides.last().map(String::as_str),
+            Some("train.max_steps=600")
+        );
+        assert_eq!(config(&[]).unwrap(), TableConfig::tiny());
+        assert!(config(&["--tasks", "det,seg"]).unwrap().tasks.len() == 2);
+        assert!(config(&["--tasks", "classification"]).is_err());
+    }
 }
