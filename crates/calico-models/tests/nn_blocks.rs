@@ -17,6 +17,8 @@ use calico_models::nn::{
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 
+mod nn_common;
+
 const UPSAMPLE_4X5: [f64; 20] = [
     0.0, 0.4, 1.0, 2.8, 4.0, 2.25, 3.25, 4.75, 7.45, 9.25, 6.75, 8.95, 12.25, 16.75, 19.75, 9.0, 11.8, 16.0,
     21.4, 25.0,
@@ -62,6 +64,11 @@ const LN_OUT: [f64; 8] = [
     5.488853430045385,
 ];
 
+/// A seeded f64 tensor with values spread in [-1, 1] (no ties, so max pooling is differentiable).
+fn seeded(shape: &[usize], seed: u64) -> Tensor {
+    nn_common::seeded_as(shape, seed, DType::F64)
+}
+
 fn assert_close(got: &[f64], want: &[f64], tol: f64) {
     assert_eq!(got.len(), want.len());
     for (i, (g, w)) in got.iter().zip(want).enumerate() {
@@ -76,22 +83,6 @@ fn flat(t: &Tensor) -> Vec<f64> {
         .unwrap()
         .to_vec1::<f64>()
         .unwrap()
-}
-
-/// A seeded f64 tensor with values spread in [-1, 1] (no ties, so max pooling is differentiable).
-fn seeded(shape: &[usize], seed: u64) -> Tensor {
-    let n: usize = shape.iter().product();
-    let v: Vec<f64> = (0..n)
-        .map(|i| {
-            let x = ((i as u64 + 1)
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(seed.wrapping_mul(1442695040888963407))
-                >> 11) as f64
-                / (1u64 << 53) as f64;
-            2.0 * x - 1.0
-        })
-        .collect();
-    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
 }
 
 /// Checks d(sum(f(x) * r))/dx against central differences at every entry of `x` (f64).

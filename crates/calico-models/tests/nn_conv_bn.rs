@@ -10,17 +10,11 @@ use calico_models::nn::{BatchNorm2d, BatchNormConfig, Conv2d, MomentumOverride};
 use candle_core::{DType, Device, ModuleT, Tensor, Var};
 use candle_nn::{Conv2dConfig, VarBuilder, VarMap};
 
+mod nn_common;
+
+/// The shared seeded input as f32.
 fn seeded(shape: &[usize], seed: u64) -> Tensor {
-    let n: usize = shape.iter().product();
-    let v: Vec<f32> = (0..n)
-        .map(|i| {
-            let h = (i as u64 + 1)
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(seed.wrapping_mul(1442695040888963407));
-            (2.0 * ((h >> 11) as f64 / (1u64 << 53) as f64) - 1.0) as f32
-        })
-        .collect();
-    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    nn_common::seeded_as(shape, seed, DType::F32)
 }
 
 fn vals(t: &Tensor) -> Vec<f32> {

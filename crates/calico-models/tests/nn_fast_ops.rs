@@ -7,21 +7,9 @@ use calico_models::nn::{BatchNorm2d, BatchNormConfig, Conv2d};
 use candle_core::{DType, Device, ModuleT, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 
-fn seeded(shape: &[usize], seed: u64, dtype: DType) -> Tensor {
-    let n: usize = shape.iter().product();
-    let v: Vec<f64> = (0..n)
-        .map(|i| {
-            let h = (i as u64 + 1)
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(seed.wrapping_mul(1442695040888963407));
-            2.0 * ((h >> 11) as f64 / (1u64 << 53) as f64) - 1.0
-        })
-        .collect();
-    Tensor::from_vec(v, shape, &Device::Cpu)
-        .unwrap()
-        .to_dtype(dtype)
-        .unwrap()
-}
+mod nn_common;
+
+use nn_common::seeded_as as seeded;
 
 fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
     (a.to_dtype(DType::F64).unwrap() - b.to_dtype(DType::F64).unwrap())
