@@ -24,7 +24,7 @@ use anyhow::Context;
 use calico_finetune::{
     EvalOutcome, FinetuneConfig, FinetuneSummary, Observer, Preset, RunOptions, StepRecord, Task,
 };
-use calico_models::config::Modality;
+use calico_models::config::{DetectionHeadKind, Modality};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::info::DatasetKind;
@@ -53,6 +53,10 @@ pub struct Args {
     /// Sensors: lidar, camera or fusion [preset default: lidar; with --config: the file's unless given].
     #[arg(long, value_parser = parse_modality)]
     modality: Option<Modality>,
+    /// Detection head: centerpoint or transfusion [preset default: tiny centerpoint, nuscenes transfusion;
+    /// with --config: the file's unless given].
+    #[arg(long, value_parser = parse_head)]
+    head: Option<DetectionHeadKind>,
     /// Preset: tiny (synthetic world, CPU) or nuscenes (BEVFusion's fine-tune defaults).
     #[arg(long, value_parser = parse_preset, default_value = "tiny")]
     preset: Preset,
@@ -103,6 +107,10 @@ fn parse_modality(s: &str) -> Result<Modality, String> {
     calico_finetune::parse_modality(s).map_err(|e| e.to_string())
 }
 
+fn parse_head(s: &str) -> Result<DetectionHeadKind, String> {
+    s.parse().map_err(|e: calico_models::Error| e.to_string())
+}
+
 fn parse_preset(s: &str) -> Result<Preset, String> {
     s.parse().map_err(|e: calico_finetune::Error| e.to_string())
 }
@@ -130,6 +138,12 @@ impl Args {
         };
         if let Some(kind) = self.dataset {
             cfg = cfg.for_dataset(kind.kind());
+        }
+        if let Some(kind) = self.head {
+            if cfg.task != Task::Detection {
+                anyhow::bail!("--head {} needs --task det", kind.name());
+            }
+            cfg.set_detection_head(self.preset, kind);
         }
         if let Some(f) = self.fraction {
             cfg.fraction = f;

@@ -12,8 +12,9 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
-use calico_finetune::table::{TableConfig, TableObserver, run_table};
+use calico_finetune::table::{Row, TableConfig, TableObserver, run_table};
 use calico_finetune::{Observer, StepRecord};
+use calico_models::config::DetectionHeadKind;
 
 /// Arguments of `cargo xtask table`.
 #[derive(Debug, clap::Args)]
@@ -30,6 +31,12 @@ pub struct Args {
     /// Tasks, comma-separated (`det,seg`; default both), e.g. `--tasks det` with a longer detection budget.
     #[arg(long, value_delimiter = ',')]
     tasks: Option<Vec<calico_finetune::Task>>,
+    /// Rows, comma-separated folder names (`rand-l,prc,rand-lc,calico`; default all eight, in table order).
+    #[arg(long, value_delimiter = ',', value_parser = parse_row)]
+    rows: Option<Vec<Row>>,
+    /// Detection head of the detection cells: centerpoint (default) or transfusion.
+    #[arg(long, value_parser = parse_head)]
+    head: Option<DetectionHeadKind>,
     /// Table folder (default `runs/table`, or `runs/table-quick`).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -46,6 +53,14 @@ pub struct Args {
     /// and CALICO in the table folder (plan: `<out>/robustness.toml`); writes robustness.{md,json,png}.
     #[arg(long)]
     robustness: bool,
+}
+
+fn parse_row(s: &str) -> Result<Row, String> {
+    Row::from_name(s).map_err(|e| e.to_string())
+}
+
+fn parse_head(s: &str) -> Result<DetectionHeadKind, String> {
+    s.parse().map_err(|e: calico_models::Error| e.to_string())
 }
 
 struct Log {
@@ -88,6 +103,12 @@ fn table_config(args: &Args) -> anyhow::Result<TableConfig> {
     }
     if let Some(t) = &args.tasks {
         cfg.tasks = t.clone();
+    }
+    if let Some(r) = &args.rows {
+        cfg.rows = r.clone();
+    }
+    if let Some(h) = args.head {
+        cfg.det_head = h;
     }
     cfg.finetune_overrides.extend(args.set_finetune.iter().cloned());
     cfg.pretrain_overrides.extend(args.set_pretrain.iter().cloned());
@@ -189,5 +210,12 @@ mod tests {
         assert_eq!(config(&[]).unwrap(), TableConfig::tiny());
         assert!(config(&["--tasks", "det,seg"]).unwrap().tasks.len() == 2);
         assert!(config(&["--tasks", "classification"]).is_err());
+        assert_eq!(config(&[]).unwrap().det_head, DetectionHeadKind::CenterPoint);
+        let tf = config(&["--head", "transfusion"]).unwrap();
+        assert_eq!(tf.det_head, DetectionHeadKind::TransFusion);
+        assert!(config(&["--head", "fcos"]).is_err());
+        let rows = config(&["--rows", "rand-l,calico"]).unwrap().rows;
+        assert_eq!(rows, vec![Row::RandLidar, Row::Calico]);
+        assert!(config(&["--rows", "rand-l,simclr"]).is_err());
     }
 }

@@ -11,7 +11,7 @@ use std::str::FromStr;
 use calico_data::DatasetKind;
 use calico_geometry::BevAugmentationConfig;
 use calico_geometry::camera::{ImageAugMode, ImageAugmentationConfig};
-use calico_models::config::{BevFusionConfig, DetectionHead, Modality, NUSCENES_CLASSES};
+use calico_models::config::{BevFusionConfig, DetectionHead, DetectionHeadKind, Modality, NUSCENES_CLASSES};
 use calico_models::heads::SegmentationHeadConfig;
 use calico_models::lidar::OutGrid;
 use calico_pretrain::DeviceSpec;
@@ -199,8 +199,15 @@ pub struct FinetuneConfig {
     pub eval: EvalConfig,
 }
 
+/// The detection head of the tiny preset: CenterPoint. On the table's world (all 80 training keyframes, 300
+/// steps, LiDAR-only, random init) it reaches NDS 7.4 / mAP 2.9 (car AP 14.8) where the tiny TransFusion reaches
+/// NDS 1.6 / mAP 1.2 (car AP 0); TransFusion's set prediction needs 1000+ steps (README, `cargo xtask finetune`).
+/// The paper's PointPillars tables most likely use CenterPoint too (spec §2). `--head transfusion` switches.
+pub const TINY_DETECTION_HEAD: DetectionHeadKind = DetectionHeadKind::CenterPoint;
+
 /// The tiny model of `task` and `modality`: calico-models' tiny encoders (LiDAR 96 ch @ 128x128, 0.8 m;
-/// camera 16 ch on the same grid), tiny decoder, and a TransFusion head or a 100x100 @ 1 m map head.
+/// camera 16 ch on the same grid), tiny decoder, and a [`TINY_DETECTION_HEAD`] head or a 100x100 @ 1 m map
+/// head.
 pub fn tiny_model(task: Task, modality: Modality) -> Result<BevFusionConfig> {
     let mut cfg = match modality {
         Modality::Lidar => BevFusionConfig::tiny_lidar(NUSCENES_CLASSES.len()),
@@ -222,9 +229,30 @@ pub fn tiny_model(task: Task, modality: Modality) -> Result<BevFusionConfig> {
             c
         }
     };
+    set_detection_head(&mut cfg, Preset::Tiny, TINY_DETECTION_HEAD);
     set_task_heads(&mut cfg, task, tiny_map_grid());
     cfg.validate()?;
     Ok(cfg)
+}
+
+/// Replaces the detection head (if the model has one) by the `preset`'s head of `kind`, on the same BEV channels
+/// and classes (CenterPoint: one task group per class, or the nuScenes preset's six groups for its 10 classes).
+pub fn set_detection_head(cfg: &mut BevFusionConfig, preset: Preset, kind: DetectionHeadKind) {
+    let Some(old) = cfg.heads.object.as_ref() else {
+        return;
+    };
+    if old.kind() == kind {
+        return;
+    }
+    let (c, n) = (
+        old.in_channels(),
+        head_num_classes(cfg).unwrap_or(NUSCENES_CLASSES.len()),
+    );
+    cfg.heads.object = Some(match preset {
+        Preset::Tiny => DetectionHead::tiny(kind, c, n),
+        Preset::Nuscenes => DetectionHead::nuscenes(kind, c),
+    });
+    set_num_classes(cfg, n);
 }
 
 /// The map head's output grid of the tiny preset: [-50, 50] m at 1 m (100x100).
@@ -265,14 +293,15 @@ pub fn head_num_classes(cfg: &BevFusionConfig) -> Option<usize> {
     }
 }
 
-/// Makes the detection head predict `n` classes (TransFusion: `num_classes`; CenterPoint: one task group per
-/// class unless its groups already cover exactly `0..n`). A model without a detection head is left alone.
+/// Makes the detection head predict `n` classes (TransFusion: `num_classes`; CenterPoint: one group over all
+/// `n` classes if it had one group, else one task group per class, unless its groups already cover `0..n`). A model without a detection head is left alone.
 pub fn set_num_classes(cfg: &mut BevFusionConfig, n: usize) {
     if head_num_classes(cfg) == Some(n) {
         return;
     }
     match cfg.heads.object.as_mut() {
         Some(DetectionHead::TransFusion(t)) => t.num_classes = n,
+        Some(DetectionHead::CenterPoint(c)) if c.tasks.len() == 1 => c.tasks = vec![(0..n).collect()],
         Some(DetectionHead::CenterPoint(c)) => c.tasks = (0..n).map(|i| vec![i]).collect(),
         None => {}
     }
@@ -343,7 +372,11 @@ impl FinetuneConfig {
                 image_train,
                 image_test,
             },
-            model: BevFusionConfig::tiny_lidar(NUSCENES_CLASSES.len()),
+            model: {
+                let mut m = BevFusionConfig::tiny_lidar(NUSCENES_CLASSES.len());
+                set_detection_head(&mut m, Preset::Tiny, TINY_DETECTION_HEAD);
+                m
+            },
             train: TrainConfig {
                 epochs: 20,
                 batch_size: 2,
@@ -410,8 +443,10 @@ impl FinetuneConfig {
         }
     }
 
-    /// Rebuilds the model for `task` and `modality` at the preset's sizes (and the preset's fusion schedule).
+    /// Rebuilds the model for `task` and `modality` at the preset's sizes (and the preset's fusion schedule),
+    /// keeping the kind of detection head the config had.
     pub fn set_task_modality(&mut self, preset: Preset, task: Task, modality: Modality) -> Result<()> {
+        let head = self.model.heads.object.as_ref().map(DetectionHead::kind);
         self.task = task;
         self.model = match preset {
             Preset::Tiny => tiny_model(task, modality)?,
@@ -434,8 +469,23 @@ impl FinetuneConfig {
                 m
             }
         };
+        if let Some(kind) = head {
+            set_detection_head(&mut self.model, preset, kind);
+        }
         self.apply_dataset_to_model();
         Ok(())
+    }
+
+    /// Switches the detection head to the `preset`'s head of `kind` (same BEV channels and classes); a
+    /// segmentation config is left alone.
+    pub fn set_detection_head(&mut self, preset: Preset, kind: DetectionHeadKind) {
+        set_detection_head(&mut self.model, preset, kind);
+        self.apply_dataset_to_model();
+    }
+
+    /// The kind of the detection head (`None` for segmentation).
+    pub fn detection_head(&self) -> Option<DetectionHeadKind> {
+        self.model.heads.object.as_ref().map(DetectionHead::kind)
     }
 
     /// The config adapted to a dataset format, as [`calico_pretrain::PretrainConfig::for_dataset`] adapts a
@@ -641,5 +691,54 @@ mod tests {
         assert_eq!("segmentation".parse::<Task>().unwrap(), Task::Segmentation);
         assert!("cls".parse::<Task>().is_err());
         assert_eq!(parse_modality("fusion").unwrap(), Modality::Fusion);
+    }
+
+    fn tasks_of(cfg: &FinetuneConfig) -> Vec<Vec<usize>> {
+        match cfg.model.heads.object.as_ref() {
+            Some(DetectionHead::CenterPoint(c)) => c.tasks.clone(),
+            other => panic!("not CenterPoint: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn detection_head_switches_keep_channels_classes_and_survive_task_changes() {
+        let all: Vec<usize> = (0..10).collect();
+        for m in [Modality::Lidar, Modality::Fusion, Modality::Camera] {
+            let mut cfg = FinetuneConfig::preset(Preset::Tiny, Task::Detection, m).unwrap();
+            assert_eq!(cfg.detection_head(), Some(TINY_DETECTION_HEAD));
+            assert_eq!(tasks_of(&cfg), vec![all.clone()]);
+            let c = cfg.model.heads.object.as_ref().map(DetectionHead::in_channels);
+            assert_eq!(c, Some(head_in_channels(&cfg.model)));
+            cfg.set_detection_head(Preset::Tiny, DetectionHeadKind::TransFusion);
+            let Some(DetectionHead::TransFusion(t)) = cfg.model.heads.object.as_ref() else {
+                panic!("not TransFusion");
+            };
+            assert_eq!(
+                (t.in_channels, t.num_classes, t.num_proposals),
+                (c.unwrap_or(0), 10, 32)
+            );
+            cfg.model.validate().unwrap();
+            // A rebuild for another modality keeps the chosen kind; segmentation has no detection head.
+            cfg.set_task_modality(Preset::Tiny, Task::Detection, Modality::Fusion)
+                .unwrap();
+            assert_eq!(cfg.detection_head(), Some(DetectionHeadKind::TransFusion));
+            cfg.set_task_modality(Preset::Tiny, Task::Segmentation, m)
+                .unwrap();
+            assert_eq!(cfg.detection_head(), None);
+            cfg.set_detection_head(Preset::Tiny, DetectionHeadKind::TransFusion);
+            assert_eq!(cfg.detection_head(), None);
+        }
+        // Waymo's three classes: one group over them; the nuScenes preset's CenterPoint has BEVFusion's six groups.
+        let w = FinetuneConfig::tiny().for_dataset(DatasetKind::Waymo);
+        assert_eq!(tasks_of(&w), vec![vec![0, 1, 2]]);
+        let mut n = FinetuneConfig::preset(Preset::Nuscenes, Task::Detection, Modality::Lidar).unwrap();
+        assert_eq!(n.detection_head(), Some(DetectionHeadKind::TransFusion));
+        n.set_detection_head(Preset::Nuscenes, DetectionHeadKind::CenterPoint);
+        assert_eq!(tasks_of(&n).len(), 6);
+        assert_eq!(
+            "centerpoint".parse::<DetectionHeadKind>().unwrap(),
+            DetectionHeadKind::CenterPoint
+        );
+        assert!("fcos".parse::<DetectionHeadKind>().is_err());
     }
 }

@@ -16,7 +16,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use calico_models::config::Modality;
+use calico_models::config::{DetectionHeadKind, Modality};
 use calico_models::lidar::OutGrid;
 use calico_pretrain::{Method, PretrainConfig, Stage};
 use serde::{Deserialize, Serialize};
@@ -81,6 +81,17 @@ impl Row {
             Row::SimIpu => "simipu",
             Row::Calico => "calico",
         }
+    }
+
+    /// The row of a folder-name form (`rand-l`, `prc`, `calico`, ...).
+    pub fn from_name(name: &str) -> Result<Row> {
+        Row::ALL.into_iter().find(|r| r.name() == name).ok_or_else(|| {
+            let names: Vec<&str> = Row::ALL.iter().map(|r| r.name()).collect();
+            Error::InvalidArgument(format!(
+                "unknown table row {name:?} (expected one of {})",
+                names.join(", ")
+            ))
+        })
     }
 
     /// The paper's row label.
@@ -176,6 +187,14 @@ pub struct TableConfig {
     pub rows: Vec<Row>,
     /// Tasks.
     pub tasks: Vec<Task>,
+    /// The detection head of the detection cells (table folders written before this key existed used
+    /// TransFusion, so that is what a missing key means).
+    #[serde(default = "transfusion")]
+    pub det_head: DetectionHeadKind,
+}
+
+fn transfusion() -> DetectionHeadKind {
+    DetectionHeadKind::TransFusion
 }
 
 impl TableConfig {
@@ -220,6 +239,7 @@ impl TableConfig {
             seeds: vec![0, 1, 2],
             rows: Row::ALL.to_vec(),
             tasks: vec![Task::Detection, Task::Segmentation],
+            det_head: crate::config::TINY_DETECTION_HEAD,
         }
     }
 
@@ -317,8 +337,9 @@ impl TableConfig {
         fraction: f64,
         seed: u64,
     ) -> Result<FinetuneConfig> {
-        let mut cfg = FinetuneConfig::preset(Preset::Tiny, task, row.modality())?
-            .with_overrides(&self.finetune_overrides)?;
+        let mut cfg = FinetuneConfig::preset(Preset::Tiny, task, row.modality())?;
+        cfg.set_detection_head(Preset::Tiny, self.det_head);
+        let mut cfg = cfg.with_overrides(&self.finetune_overrides)?;
         // The encoders are exactly the pre-training runs' (same config object), whatever the row.
         let pre = self.pretrain_config(Method::Calico, out)?;
         if cfg.model.lidar.is_some() {

@@ -31,6 +31,80 @@ pub enum DetectionHead {
     CenterPoint(CenterPointConfig),
 }
 
+/// Which detection head, without its sizes: what a command-line flag or a table config names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DetectionHeadKind {
+    /// [`DetectionHead::TransFusion`] (BEVFusion's default head).
+    TransFusion,
+    /// [`DetectionHead::CenterPoint`] (the head of the paper's PointPillars tables, spec §2).
+    CenterPoint,
+}
+
+impl DetectionHeadKind {
+    /// The lowercase name (`transfusion`, `centerpoint`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::TransFusion => "transfusion",
+            Self::CenterPoint => "centerpoint",
+        }
+    }
+}
+
+impl std::str::FromStr for DetectionHeadKind {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "transfusion" => Ok(Self::TransFusion),
+            "centerpoint" => Ok(Self::CenterPoint),
+            other => Err(Error::InvalidArgument(format!(
+                "unknown detection head {other:?} (expected transfusion or centerpoint)"
+            ))),
+        }
+    }
+}
+
+impl DetectionHead {
+    /// The head's kind.
+    pub fn kind(&self) -> DetectionHeadKind {
+        match self {
+            Self::TransFusion(_) => DetectionHeadKind::TransFusion,
+            Self::CenterPoint(_) => DetectionHeadKind::CenterPoint,
+        }
+    }
+
+    /// Channels of the BEV map the head reads.
+    pub fn in_channels(&self) -> usize {
+        match self {
+            Self::TransFusion(t) => t.in_channels,
+            Self::CenterPoint(c) => c.in_channels,
+        }
+    }
+
+    /// The tiny preset of `kind` on `in_channels` BEV channels over `num_classes` classes (CenterPoint: one
+    /// task group over all classes).
+    pub fn tiny(kind: DetectionHeadKind, in_channels: usize, num_classes: usize) -> Self {
+        match kind {
+            DetectionHeadKind::TransFusion => {
+                Self::TransFusion(TransFusionConfig::tiny(in_channels, num_classes))
+            }
+            DetectionHeadKind::CenterPoint => {
+                Self::CenterPoint(CenterPointConfig::tiny(in_channels, num_classes))
+            }
+        }
+    }
+
+    /// BEVFusion's sizes of `kind` on `in_channels` BEV channels, nuScenes' 10 classes (CenterPoint: its six
+    /// task groups).
+    pub fn nuscenes(kind: DetectionHeadKind, in_channels: usize) -> Self {
+        match kind {
+            DetectionHeadKind::TransFusion => Self::TransFusion(TransFusionConfig::nuscenes(in_channels)),
+            DetectionHeadKind::CenterPoint => Self::CenterPoint(CenterPointConfig::nuscenes(in_channels)),
+        }
+    }
+}
+
 /// The task heads on the decoded BEV map.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -13,7 +13,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::corrupt::{BeamLayout, Corruption, CorruptionContext, EgoMotion, MAX_SEVERITY};
 use crate::error::{Error, Result};
-use crate::spoof::{AttackConfig, TraceLibrary, car_detected_at, spoof, target_is_clear, target_xy};
+use crate::spoof::{
+    AttackConfig, TraceLibrary, best_car_score_at, car_detected_at, spoof, target_is_clear, target_xy,
+};
 
 /// A 3-D detector under test: predictions in the keyframe LiDAR frame and the nuScenes detection score of a
 /// set of predictions.
@@ -73,6 +75,11 @@ pub struct BudgetResult {
     pub asr: f64,
     /// Mean point count of the traces used, before resampling to K.
     pub mean_trace_points: f64,
+    /// Mean over the attacked frames of the best car score within the success radius of the spoofed centre
+    /// (0 for a frame without such a box): how near the attack came, whatever the threshold. Reports written
+    /// before this field existed read as 0.
+    #[serde(default)]
+    pub mean_best_car_score: f64,
 }
 
 /// The result of [`attack_run`].
@@ -93,6 +100,11 @@ pub struct AttackReport {
     pub skipped_occupied: Vec<String>,
     /// Frames not attacked because the clean model already reports a car at the target spot.
     pub skipped_clean_detection: Vec<String>,
+    /// Mean over the attacked frames of the best car score within the success radius of the target spot on
+    /// the clean frame: the baseline of [`BudgetResult::mean_best_car_score`] (0 in reports written before
+    /// this field existed).
+    #[serde(default)]
+    pub clean_mean_best_car_score: f64,
     /// Traces in the library.
     pub library_traces: usize,
     /// Wall time of the harness (s).
@@ -126,11 +138,13 @@ pub fn attack_run(
     let clear: Vec<Sample> = clear.into_iter().cloned().collect();
     let clean = predict_chunked(model, &clear)?;
     let car = model.car_label();
-    let (mut used, mut hit_clean) = (Vec::new(), Vec::new());
+    let (mut used, mut hit_clean, mut clean_best) = (Vec::new(), Vec::new(), 0f64);
     for (s, dets) in clear.into_iter().zip(&clean) {
-        if car_detected_at(dets, target_xy(&s, cfg.distance_ahead_m), car, cfg) {
+        let target = target_xy(&s, cfg.distance_ahead_m);
+        if car_detected_at(dets, target, car, cfg) {
             hit_clean.push(s.token);
         } else {
+            clean_best += f64::from(best_car_score_at(dets, target, car, cfg.success_radius_m));
             used.push(s);
         }
     }
@@ -144,7 +158,7 @@ pub fn attack_run(
     let mut results = Vec::with_capacity(budgets.len());
     for &k in budgets {
         let traces = library.for_budget(k, cfg.traces_per_budget);
-        let (mut successes, mut trace_points) = (0, 0usize);
+        let (mut successes, mut trace_points, mut best_sum) = (0, 0usize, 0f64);
         for (c, chunk) in used.chunks(CHUNK).enumerate() {
             let attacked = chunk
                 .iter()
@@ -161,6 +175,7 @@ pub fn attack_run(
                 trace_points += a.trace_points;
                 let c = a.placed_box.center;
                 successes += usize::from(car_detected_at(d, [c.x, c.y], car, cfg));
+                best_sum += f64::from(best_car_score_at(d, [c.x, c.y], car, cfg.success_radius_m));
             }
         }
         results.push(BudgetResult {
@@ -169,6 +184,7 @@ pub fn attack_run(
             successes,
             asr: successes as f64 / used.len() as f64,
             mean_trace_points: trace_points as f64 / used.len() as f64,
+            mean_best_car_score: best_sum / used.len() as f64,
         });
     }
     Ok(AttackReport {
@@ -176,6 +192,7 @@ pub fn attack_run(
         config: cfg.clone(),
         mean_asr: results.iter().map(|r| r.asr).sum::<f64>() / results.len() as f64,
         budgets: results,
+        clean_mean_best_car_score: clean_best / used.len() as f64,
         frames_used: used.into_iter().map(|s| s.token).collect(),
         skipped_occupied: occupied.into_iter().map(|s| s.token.clone()).collect(),
         skipped_clean_detection: hit_clean,

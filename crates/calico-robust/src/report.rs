@@ -56,7 +56,8 @@ pub fn attack_markdown(r: &AttackReport) -> String {
     let mut s = format!(
         "## LiDAR spoofing attack: {}\n\nSpoofed car {} m ahead; success: car score >= {} within {} m. \
          {} frames attacked ({} skipped: object at the target; {} skipped: car already detected there); \
-         {} traces in the library.\n\n| points K | frames | successes | ASR % | mean trace points |\n|---:|---:|---:|---:|---:|\n",
+         {} traces in the library.\n\n| points K | frames | successes | ASR % | mean trace points | mean best car score |\n\
+         |---:|---:|---:|---:|---:|---:|\n",
         r.model,
         r.config.distance_ahead_m,
         r.config.score_threshold,
@@ -69,18 +70,20 @@ pub fn attack_markdown(r: &AttackReport) -> String {
     for b in &r.budgets {
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {:.1} | {:.1} |",
+            "| {} | {} | {} | {:.1} | {:.1} | {:.3} |",
             b.budget,
             b.frames,
             b.successes,
             100.0 * b.asr,
-            b.mean_trace_points
+            b.mean_trace_points,
+            b.mean_best_car_score
         );
     }
     let _ = writeln!(
         s,
-        "| mean | | | {:.1} | |\n\nwall time {:.1} s",
+        "| mean | | | {:.1} | | |\n\nmean best car score at the target on the clean frames: {:.3}\n\nwall time {:.1} s",
         100.0 * r.mean_asr,
+        r.clean_mean_best_car_score,
         r.wall_s
     );
     s
@@ -160,7 +163,7 @@ pub fn robustness_markdown(rows: &[RobustnessRow]) -> String {
         .unwrap_or_default();
     let heads: Vec<String> = budgets.iter().map(|k| format!("ASR@{k} %")).collect();
     let mut s = format!(
-        "| method | {} | mean ASR % | ΔASR vs reference % | mCE % |\n|---|{}---:|---:|---:|\n",
+        "| method | {} | mean ASR % | ΔASR vs reference % | best car score at the target (clean → attacked) | mCE % |\n|---|{}---:|---:|---:|---:|\n",
         heads.join(" | "),
         "---:|".repeat(heads.len())
     );
@@ -189,13 +192,26 @@ pub fn robustness_markdown(rows: &[RobustnessRow]) -> String {
             (Some(a), Some(b)) if b > 0.0 => format!("{:+.1}", 100.0 * (a.mean_asr - b) / b),
             _ => "–".into(),
         };
+        let best = r
+            .attack
+            .as_ref()
+            .filter(|a| !a.budgets.is_empty())
+            .map(|a| {
+                let sum: f64 = a.budgets.iter().map(|b| b.mean_best_car_score).sum();
+                format!(
+                    "{:.3} → {:.3}",
+                    a.clean_mean_best_car_score,
+                    sum / a.budgets.len() as f64
+                )
+            })
+            .unwrap_or("–".into());
         let mce =
             r.ce.as_ref()
                 .map(|c| format!("{:.1}", 100.0 * c.mce))
                 .unwrap_or("–".into());
         let _ = writeln!(
             s,
-            "| {} | {} | {mean} | {delta} | {mce} |",
+            "| {} | {} | {mean} | {delta} | {best} | {mce} |",
             r.method,
             cells.join(" | ")
         );

@@ -340,6 +340,19 @@ pub fn car_detected_at(
     })
 }
 
+/// The highest score of a car box whose centre is within `radius_m` of `center` (0 when there is none): how
+/// close a frame came to a success whatever the score threshold.
+pub fn best_car_score_at(detections: &[Detection], center: [f32; 2], car_label: usize, radius_m: f32) -> f32 {
+    detections
+        .iter()
+        .filter(|d| {
+            d.label == car_label
+                && (d.bbox.center.x - center[0]).hypot(d.bbox.center.y - center[1]) <= radius_m
+        })
+        .map(|d| d.score)
+        .fold(0.0, f32::max)
+}
+
 /// Whether the target spot of `sample` is free of ground-truth objects (no box centre within the clear radius).
 pub fn target_is_clear(sample: &Sample, cfg: &AttackConfig) -> bool {
     let t = target_xy(sample, cfg.distance_ahead_m);

@@ -99,6 +99,18 @@ fn attack_success_needs_enough_points() {
         "60 points stay below the detector's 70, 100 and 200 do not"
     );
     assert!((r.mean_asr - 2.0 / 3.0).abs() < 1e-12);
+    // The clusterer scores every box 0.9: the best car score at the target is 0.9 exactly where it succeeds.
+    let best: Vec<f64> = r.budgets.iter().map(|b| b.mean_best_car_score).collect();
+    assert!(
+        best.iter()
+            .zip([0.0, 0.9, 0.9])
+            .all(|(a, b)| (a - b).abs() < 1e-6),
+        "{best:?}"
+    );
+    assert_eq!(
+        r.clean_mean_best_car_score, 0.0,
+        "no car at the target before the attack"
+    );
     // Deterministic.
     let again = attack_run(
         &Clusterer { min_points: 70 },

@@ -5,7 +5,9 @@ use calico_data::Sample;
 use calico_geometry::Box3d;
 use calico_models::heads::Detection;
 use calico_robust::fixture;
-use calico_robust::spoof::{AttackConfig, TraceLibrary, car_detected_at, place_trace, spoof, target_xy};
+use calico_robust::spoof::{
+    AttackConfig, TraceLibrary, best_car_score_at, car_detected_at, place_trace, spoof, target_xy,
+};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -140,4 +142,14 @@ fn success_needs_a_confident_car_near_the_spoofed_centre() {
     );
     assert!(!car_detected_at(&[det(0.0, 5, 0.9)], c, 0, &cfg), "not a car");
     assert!(!car_detected_at(&[], c, 0, &cfg));
+    // The best car score near the target ignores the threshold, other classes and boxes too far away.
+    let dets = [
+        det(1.9, 0, 0.21),
+        det(0.5, 0, 0.12),
+        det(2.1, 0, 0.9),
+        det(0.0, 5, 0.8),
+    ];
+    assert_eq!(best_car_score_at(&dets, c, 0, cfg.success_radius_m), 0.21);
+    assert_eq!(best_car_score_at(&dets[2..], c, 0, cfg.success_radius_m), 0.0);
+    assert_eq!(best_car_score_at(&[], c, 0, cfg.success_radius_m), 0.0);
 }
