@@ -23,7 +23,7 @@ use crate::error::{Error, Result};
 /// The downstream task (the paper's two: 3-D detection and BEV map segmentation).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum Task {
-    /// 3-D object detection (TransFusion head; nuScenes mAP / NDS).
+    /// 3-D object detection (CenterPoint or TransFusion head; nuScenes mAP / NDS).
     #[serde(rename = "det", alias = "detection")]
     Detection,
     /// BEV map segmentation (6 classes; IoU at BEVFusion's thresholds, mIoU).
