@@ -236,7 +236,8 @@ pub fn tiny_model(task: Task, modality: Modality) -> Result<BevFusionConfig> {
 }
 
 /// Replaces the detection head (if the model has one) by the `preset`'s head of `kind`, on the same BEV channels
-/// and classes (CenterPoint: one task group per class, or the nuScenes preset's six groups for its 10 classes).
+/// and classes (tiny CenterPoint: one task group over all classes; nuscenes: BEVFusion's six groups, or one
+/// group per class for another class count).
 pub fn set_detection_head(cfg: &mut BevFusionConfig, preset: Preset, kind: DetectionHeadKind) {
     let Some(old) = cfg.heads.object.as_ref() else {
         return;
@@ -294,7 +295,8 @@ pub fn head_num_classes(cfg: &BevFusionConfig) -> Option<usize> {
 }
 
 /// Makes the detection head predict `n` classes (TransFusion: `num_classes`; CenterPoint: one group over all
-/// `n` classes if it had one group, else one task group per class, unless its groups already cover `0..n`). A model without a detection head is left alone.
+/// `n` classes if it had one group, else one task group per class, unless its groups already cover `0..n`).
+/// A model without a detection head is left alone.
 pub fn set_num_classes(cfg: &mut BevFusionConfig, n: usize) {
     if head_num_classes(cfg) == Some(n) {
         return;
