@@ -3,7 +3,8 @@
 //!
 //! `cargo xtask attack --run RUN --budgets 60,100,200` takes the car point traces of the run's training split
 //! (ground-truth boxes), places one 10 m ahead of the ego vehicle in its lane in every usable frame of the
-//! evaluation split, resampled to exactly K points and appended to the keyframe sweep (images unchanged), and
+//! evaluation split, resampled to exactly K points and added to the keyframe sweep at the scan positions of their rays (images
+//! unchanged), and
 //! counts a success when the model reports a car with score >= 0.3 within 2 m of the spoofed centre. Writes
 //! `attack.json`, `attack.md` and `attack.png` into the run folder and prints the table.
 
@@ -34,6 +35,10 @@ pub struct Args {
     /// Seed of the resampling.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Where the spoofed points go in the sweep: `scan-order` (on their rays' scan positions, kept or dropped
+    /// by the voxelisation as a real car's returns would be) or `after-keyframe` (after the keyframe's points).
+    #[arg(long, default_value = "scan-order")]
+    insertion: calico_robust::Insertion,
 }
 
 /// Runs `cargo xtask attack`.
@@ -44,6 +49,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         score_threshold: args.score_threshold,
         success_radius_m: args.radius_m,
         seed: args.seed,
+        insertion: args.insertion,
         ..AttackConfig::paper()
     };
     let report = calico_robust::finetuned::attack_dir(&args.run, &args.budgets, &cfg)

@@ -125,6 +125,25 @@ impl Detector for FinetunedDetector {
         self.model.predict(samples).map_err(model_err(&self.name))
     }
 
+    /// The LiDAR branch's pillarisation of the sweep as evaluation feeds it (identity augmentation: the
+    /// points in `sample.lidar.points` order); `None` for a camera-only model.
+    fn kept_points(&self, sample: &Sample) -> Result<Option<Vec<bool>>> {
+        let Some(lidar) = &self.model.config().model.lidar else {
+            return Ok(None);
+        };
+        let points: Vec<[f32; calico_models::lidar::POINT_DIMS]> = sample
+            .lidar
+            .points
+            .iter()
+            .map(|p| [p.x_m, p.y_m, p.z_m, p.intensity, p.time_lag_s])
+            .collect();
+        let kept = calico_models::lidar::kept_points(&lidar.voxelize, &points).map_err(|e| Error::Model {
+            model: self.name.clone(),
+            reason: e.to_string(),
+        })?;
+        Ok(Some(kept))
+    }
+
     /// NDS as calico-eval (= nuscenes-devkit) computes it on the given samples. The devkit evaluates whole
     /// splits; when `samples` is a part of the evaluation split, the other samples are added without boxes
     /// and then left out of the evaluated set, so the metric is that of exactly these samples.

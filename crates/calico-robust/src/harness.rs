@@ -28,6 +28,11 @@ pub trait Detector {
     fn predict(&self, samples: &[Sample]) -> Result<Vec<Vec<Detection>>>;
     /// NDS of `detections` on `samples` (their ground truth, tokens and poses).
     fn nds(&self, samples: &[Sample], detections: &[Vec<Detection>]) -> Result<f64>;
+    /// For each point of `sample.lidar.points`, whether the model's voxelisation keeps it (`None`, the
+    /// default, when the model cannot say): how many spoofed points reach the network.
+    fn kept_points(&self, _sample: &Sample) -> Result<Option<Vec<bool>>> {
+        Ok(None)
+    }
 }
 
 /// Samples handed to [`Detector::predict`] at once (bounds the memory of corrupted copies).
@@ -80,6 +85,10 @@ pub struct BudgetResult {
     /// before this field existed read as 0.
     #[serde(default)]
     pub mean_best_car_score: f64,
+    /// Mean over the attacked frames of the spoofed points the model's voxelisation keeps (of K), when the
+    /// model can say ([`Detector::kept_points`]); absent in older reports.
+    #[serde(default)]
+    pub mean_spoofed_points_kept: Option<f64>,
 }
 
 /// The result of [`attack_run`].
@@ -159,6 +168,7 @@ pub fn attack_run(
     for &k in budgets {
         let traces = library.for_budget(k, cfg.traces_per_budget);
         let (mut successes, mut trace_points, mut best_sum) = (0, 0usize, 0f64);
+        let mut kept_sum = Some(0usize);
         for (c, chunk) in used.chunks(CHUNK).enumerate() {
             let attacked = chunk
                 .iter()
@@ -172,6 +182,15 @@ pub fn attack_run(
             let inputs: Vec<Sample> = attacked.iter().map(|a| a.sample.clone()).collect();
             let dets = predict_chunked(model, &inputs)?;
             for (a, d) in attacked.iter().zip(&dets) {
+                if let Some(sum) = kept_sum {
+                    kept_sum = model.kept_points(&a.sample)?.map(|kept| {
+                        sum + a
+                            .spoofed_indices
+                            .iter()
+                            .filter(|&&i| kept.get(i) == Some(&true))
+                            .count()
+                    });
+                }
                 trace_points += a.trace_points;
                 let c = a.placed_box.center;
                 successes += usize::from(car_detected_at(d, [c.x, c.y], car, cfg));
@@ -185,6 +204,7 @@ pub fn attack_run(
             asr: successes as f64 / used.len() as f64,
             mean_trace_points: trace_points as f64 / used.len() as f64,
             mean_best_car_score: best_sum / used.len() as f64,
+            mean_spoofed_points_kept: kept_sum.map(|n| n as f64 / used.len() as f64),
         });
     }
     Ok(AttackReport {

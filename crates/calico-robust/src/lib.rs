@@ -6,7 +6,8 @@
 //! - [`spoof`]: [`TraceLibrary`] (real car point traces from a split's ground truth, taken with
 //!   [`calico_geometry::Box3d::contains`]), [`target_xy`] (10 m ahead along the ego +x axis, from the
 //!   calibration), [`place_trace`] (rotate about the sensor to the target azimuth, shift radially to the target
-//!   range), [`resample`] (exactly K points), [`inject`] (appended to the keyframe sweep) and the success test
+//!   range), [`resample`] (exactly K points), [`inject`] (added to the keyframe sweep in scan order by default,
+//!   [`Insertion`]) and the success test
 //!   [`car_detected_at`].
 //! - [`corrupt`]: the [`Corruption`] enum, 13 corruptions of the LiDAR (fog, rain, snow, beam dropping,
 //!   crosstalk, incomplete echo, motion blur), the cameras (motion blur, brightness, darkness, dropout) and their
@@ -77,5 +78,5 @@ pub use harness::{
 };
 pub use report::{RobustnessRow, attack_markdown, corrupt_markdown, robustness_markdown};
 pub use spoof::{
-    AttackConfig, Trace, TraceLibrary, car_detected_at, inject, place_trace, resample, target_xy,
+    AttackConfig, Insertion, Trace, TraceLibrary, car_detected_at, inject, place_trace, resample, target_xy,
 };

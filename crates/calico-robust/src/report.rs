@@ -54,12 +54,14 @@ pub fn load_json<T: DeserializeOwned>(path: &Path) -> Result<T> {
 /// The attack as a Markdown table: one row per budget and the mean.
 pub fn attack_markdown(r: &AttackReport) -> String {
     let mut s = format!(
-        "## LiDAR spoofing attack: {}\n\nSpoofed car {} m ahead; success: car score >= {} within {} m. \
-         {} frames attacked ({} skipped: object at the target; {} skipped: car already detected there); \
-         {} traces in the library.\n\n| points K | frames | successes | ASR % | mean trace points | mean best car score |\n\
-         |---:|---:|---:|---:|---:|---:|\n",
+        "## LiDAR spoofing attack: {}\n\nSpoofed car {} m ahead, insertion {}; success: car score >= {} \
+         within {} m. {} frames attacked ({} skipped: object at the target; {} skipped: car already detected \
+         there); {} traces in the library.\n\n| points K | frames | successes | ASR % | mean trace points | \
+         spoofed points kept by the voxelisation | mean best car score |\n\
+         |---:|---:|---:|---:|---:|---:|---:|\n",
         r.model,
         r.config.distance_ahead_m,
+        r.config.insertion.name(),
         r.config.score_threshold,
         r.config.success_radius_m,
         r.frames_used.len(),
@@ -70,18 +72,21 @@ pub fn attack_markdown(r: &AttackReport) -> String {
     for b in &r.budgets {
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {:.1} | {:.1} | {:.3} |",
+            "| {} | {} | {} | {:.1} | {:.1} | {} | {:.3} |",
             b.budget,
             b.frames,
             b.successes,
             100.0 * b.asr,
             b.mean_trace_points,
+            b.mean_spoofed_points_kept
+                .map(|n| format!("{n:.1}"))
+                .unwrap_or_else(|| "–".into()),
             b.mean_best_car_score
         );
     }
     let _ = writeln!(
         s,
-        "| mean | | | {:.1} | | |\n\nmean best car score at the target on the clean frames: {:.3}\n\nwall time {:.1} s",
+        "| mean | | | {:.1} | | | |\n\nmean best car score at the target on the clean frames: {:.3}\n\nwall time {:.1} s",
         100.0 * r.mean_asr,
         r.clean_mean_best_car_score,
         r.wall_s
@@ -163,7 +168,7 @@ pub fn robustness_markdown(rows: &[RobustnessRow]) -> String {
         .unwrap_or_default();
     let heads: Vec<String> = budgets.iter().map(|k| format!("ASR@{k} %")).collect();
     let mut s = format!(
-        "| method | {} | mean ASR % | ΔASR vs reference % | best car score at the target (clean → attacked) | mCE % |\n|---|{}---:|---:|---:|---:|\n",
+        "| method | {} | mean ASR % | ΔASR vs reference % | spoofed points kept (per K) | best car score at the target (clean → attacked) | mCE % |\n|---|{}---:|---:|---:|---:|---:|\n",
         heads.join(" | "),
         "---:|".repeat(heads.len())
     );
@@ -205,13 +210,24 @@ pub fn robustness_markdown(rows: &[RobustnessRow]) -> String {
                 )
             })
             .unwrap_or("–".into());
+        let kept = r
+            .attack
+            .as_ref()
+            .and_then(|a| {
+                a.budgets
+                    .iter()
+                    .map(|b| b.mean_spoofed_points_kept.map(|n| format!("{n:.0}")))
+                    .collect::<Option<Vec<_>>>()
+            })
+            .map(|v| v.join(" / "))
+            .unwrap_or("–".into());
         let mce =
             r.ce.as_ref()
                 .map(|c| format!("{:.1}", 100.0 * c.mce))
                 .unwrap_or("–".into());
         let _ = writeln!(
             s,
-            "| {} | {} | {mean} | {delta} | {best} | {mce} |",
+            "| {} | {} | {mean} | {delta} | {kept} | {best} | {mce} |",
             r.method,
             cells.join(" | ")
         );

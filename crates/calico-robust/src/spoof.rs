@@ -1,6 +1,13 @@
 //! The black-box LiDAR spoofing attack of Sun et al. (USENIX Security 2020) as spec §7.1 describes it: a
 //! library of real car point traces, a trace placed range-consistently ahead of the ego vehicle, resampled to
-//! exactly K points and appended to the keyframe sweep, and the success check on the detections.
+//! exactly K points and added to the keyframe sweep, and the success check on the detections.
+//!
+//! Where the K points go in the sweep matters: a hard voxelisation keeps the *first* points of each pillar, so
+//! points placed after the whole sweep are dropped wherever the real returns already fill the pillars (at the
+//! tiny preset's 1.6 m pillars that is most of the ground 10 m ahead). [`Insertion::ScanOrder`] (the default)
+//! puts each spoofed point where the sensor records it: on the ray it travels, just before that ray's real
+//! return (the spoofed pulse arrives first), so spoofed points are kept or dropped exactly as the returns of a
+//! real car there would be. [`Insertion::AfterKeyframe`] is the literal "append" of spec §7.1.
 
 use calico_data::{ClassLabel, DetectionClass, LidarPoint, Sample, SceneDataset};
 use calico_geometry::Box3d;
@@ -33,6 +40,57 @@ pub struct AttackConfig {
     pub min_trace_points: usize,
     /// Seed of the resampling.
     pub seed: u64,
+    /// Where the spoofed points go in the keyframe sweep. Reports written before this setting existed used
+    /// [`Insertion::AfterKeyframe`] and read as such.
+    #[serde(default = "Insertion::legacy")]
+    pub insertion: Insertion,
+}
+
+/// Where [`inject`] puts the spoofed points in the point order of the keyframe sweep (exactly K are added;
+/// the sweep keeps all its own points except with [`Insertion::ReplaceRay`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Insertion {
+    /// Each spoofed point just before the keyframe return whose ray direction is nearest to its own: the scan
+    /// position of the ray it travels (for a sweep stored in firing order, as nuScenes and the synthetic
+    /// world store them).
+    ScanOrder,
+    /// After the keyframe's own points, before the older sweeps.
+    AfterKeyframe,
+    /// [`Insertion::ScanOrder`], and the real return on a spoofed point's ray is removed when it lies farther
+    /// than the spoofed point: what a single-return sensor records when the spoofed pulse arrives first (the
+    /// keyframe then has K spoofed points and fewer real ones).
+    ReplaceRay,
+}
+
+impl Insertion {
+    fn legacy() -> Self {
+        Insertion::AfterKeyframe
+    }
+
+    /// The name used on the command line and in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Insertion::ScanOrder => "scan-order",
+            Insertion::AfterKeyframe => "after-keyframe",
+            Insertion::ReplaceRay => "replace-ray",
+        }
+    }
+}
+
+impl std::str::FromStr for Insertion {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "scan-order" | "scan_order" => Ok(Insertion::ScanOrder),
+            "after-keyframe" | "after_keyframe" => Ok(Insertion::AfterKeyframe),
+            "replace-ray" | "replace_ray" => Ok(Insertion::ReplaceRay),
+            other => Err(Error::InvalidArgument(format!(
+                "unknown spoofed-point insertion {other:?} (scan-order | after-keyframe | replace-ray)"
+            ))),
+        }
+    }
 }
 
 impl AttackConfig {
@@ -47,6 +105,7 @@ impl AttackConfig {
             traces_per_budget: 8,
             min_trace_points: 10,
             seed: 0,
+            insertion: Insertion::ScanOrder,
         }
     }
 
@@ -275,18 +334,82 @@ pub fn resample(
     Ok(out)
 }
 
-/// `sample` with `points` appended to its keyframe sweep (inserted after the keyframe's own points, before
-/// the older sweeps, with time lag 0; `keyframe_points` grows by their number). Images and boxes unchanged.
-pub fn inject(sample: &Sample, points: &[LidarPoint]) -> Sample {
-    let mut out = sample.clone();
-    let at = out.keyframe_points.min(out.lidar.len());
-    let spoofed = points.iter().map(|p| LidarPoint {
+/// `sample` with `points` added to its keyframe sweep (time lag 0; `keyframe_points` counts the new keyframe;
+/// images, boxes and the older sweeps unchanged), placed as `insertion` says, and the index in the new sweep of
+/// each spoofed point (in the order of `points`).
+pub fn inject(sample: &Sample, points: &[LidarPoint], insertion: Insertion) -> (Sample, Vec<usize>) {
+    let kf = sample.keyframe_points.min(sample.lidar.len());
+    let spoofed = |p: &LidarPoint| LidarPoint {
         time_lag_s: 0.0,
         ..*p
-    });
-    out.lidar.points.splice(at..at, spoofed);
-    out.keyframe_points = at + points.len();
-    out
+    };
+    // Position in the old keyframe before which each spoofed point goes.
+    let before: Vec<usize> = match insertion {
+        Insertion::AfterKeyframe => vec![kf; points.len()],
+        Insertion::ScanOrder | Insertion::ReplaceRay => nearest_rays(&sample.lidar.points[..kf], points),
+    };
+    // Real returns the spoofed pulses hide: farther along the same ray than a spoofed point.
+    let mut hidden = vec![false; kf];
+    if insertion == Insertion::ReplaceRay {
+        for (p, &j) in points.iter().zip(&before) {
+            if let Some(r) = sample.lidar.points.get(j).filter(|_| j < kf) {
+                hidden[j] |= range_m(r) > range_m(p);
+            }
+        }
+    }
+    let mut order: Vec<usize> = (0..points.len()).collect();
+    order.sort_by_key(|&i| before[i]); // stable: points bound for one ray keep their order
+    let mut out = sample.clone();
+    let old = &sample.lidar.points;
+    let mut merged = Vec::with_capacity(old.len() + points.len());
+    let mut index = vec![0usize; points.len()];
+    let mut order = order.into_iter().peekable();
+    for (j, p) in old.iter().enumerate() {
+        while let Some(i) = order.next_if(|&i| before[i] == j) {
+            index[i] = merged.len();
+            merged.push(spoofed(&points[i]));
+        }
+        if !hidden.get(j).copied().unwrap_or(false) {
+            merged.push(*p);
+        }
+    }
+    for i in order {
+        index[i] = merged.len();
+        merged.push(spoofed(&points[i]));
+    }
+    out.lidar.points = merged;
+    out.keyframe_points = kf + points.len() - hidden.iter().filter(|&&h| h).count();
+    (out, index)
+}
+
+fn range_m(p: &LidarPoint) -> f32 {
+    (p.x_m * p.x_m + p.y_m * p.y_m + p.z_m * p.z_m).sqrt()
+}
+
+/// For each of `points`, the index in `sweep` of the return with the nearest ray direction (largest cosine;
+/// the first on ties), or `sweep.len()` for an empty sweep or a point at the sensor origin.
+fn nearest_rays(sweep: &[LidarPoint], points: &[LidarPoint]) -> Vec<usize> {
+    let unit = |p: &LidarPoint| {
+        let n = (p.x_m * p.x_m + p.y_m * p.y_m + p.z_m * p.z_m).sqrt();
+        (n > 1e-6 && n.is_finite()).then(|| [p.x_m / n, p.y_m / n, p.z_m / n])
+    };
+    let rays: Vec<Option<[f32; 3]>> = sweep.iter().map(unit).collect();
+    points
+        .iter()
+        .map(|p| {
+            let Some(d) = unit(p) else { return sweep.len() };
+            let mut best = (f32::NEG_INFINITY, sweep.len());
+            for (j, r) in rays.iter().enumerate() {
+                if let Some(r) = r {
+                    let c = r[0] * d[0] + r[1] * d[1] + r[2] * d[2];
+                    if c > best.0 {
+                        best = (c, j);
+                    }
+                }
+            }
+            best.1
+        })
+        .collect()
 }
 
 /// One attacked frame.
@@ -300,9 +423,12 @@ pub struct Spoofed {
     pub trace_token: String,
     /// Points of the trace before resampling.
     pub trace_points: usize,
+    /// Index of each spoofed point in `sample.lidar.points`.
+    pub spoofed_indices: Vec<usize>,
 }
 
-/// Builds the attacked version of `sample` with `trace` and budget `k` (exactly `k` points appended).
+/// Builds the attacked version of `sample` with `trace` and budget `k` (exactly `k` points added, placed as
+/// `cfg.insertion` says).
 pub fn spoof(
     sample: &Sample,
     trace: &Trace,
@@ -317,11 +443,13 @@ pub fn spoof(
     }
     let (placed, placed_box) = place_trace(trace, target_xy(sample, cfg.distance_ahead_m));
     let points = resample(&placed, k, cfg.jitter_m, rng)?;
+    let (attacked, spoofed_indices) = inject(sample, &points, cfg.insertion);
     Ok(Spoofed {
-        sample: inject(sample, &points),
+        sample: attacked,
         placed_box,
         trace_token: trace.source_token.clone(),
         trace_points: trace.points.len(),
+        spoofed_indices,
     })
 }
 

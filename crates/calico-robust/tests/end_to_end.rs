@@ -56,6 +56,28 @@ fn harness_runs_on_a_tiny_fine_tuned_model() {
             .iter()
             .all(|b| (0.0..=1.0).contains(&b.asr) && b.frames == attack.frames_used.len())
     );
+    // The LiDAR model says how many spoofed points its pillarisation keeps: some, at most K.
+    for b in &attack.budgets {
+        let kept = b.mean_spoofed_points_kept.unwrap();
+        assert!(kept > 0.0 && kept <= b.budget as f64, "K {}: {kept}", b.budget);
+    }
+    // Kept points agree with pillarize: as many as the pillars hold in total.
+    let det = FinetunedDetector::load(&run).unwrap();
+    let s0 = &det.eval_samples().unwrap()[0];
+    let kept = det.kept_points(s0).unwrap().unwrap();
+    let rows: Vec<[f32; 5]> = s0
+        .lidar
+        .points
+        .iter()
+        .map(|p| [p.x_m, p.y_m, p.z_m, p.intensity, p.time_lag_s])
+        .collect();
+    let voxelize = &det.model().config().model.lidar.as_ref().unwrap().voxelize;
+    let pillars = calico_models::lidar::pillarize(voxelize, &rows).unwrap();
+    assert_eq!(kept.len(), s0.lidar.len());
+    assert_eq!(
+        kept.iter().filter(|&&k| k).count(),
+        pillars.counts.iter().sum::<usize>()
+    );
 
     let mut cfg = CorruptConfig::full();
     cfg.corruptions = vec![Corruption::BeamDropping, Corruption::Darkness];
@@ -72,7 +94,6 @@ fn harness_runs_on_a_tiny_fine_tuned_model() {
     assert_eq!(ce.rows.len(), 1);
     assert!(ce.mce.is_finite() && ce.mce > 0.0);
     // The harness's NDS equals the fine-tune crate's evaluation on the whole split, and works on a part of it.
-    let det = FinetunedDetector::load(&run).unwrap();
     let samples = det.eval_samples().unwrap();
     let dets = det.predict(&samples).unwrap();
     let whole = det

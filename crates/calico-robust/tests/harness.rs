@@ -10,7 +10,7 @@ use calico_robust::{CorruptConfig, Corruption, attack_run, corrupt_run, corrupti
 use nalgebra::Point3;
 
 /// Reports a car (label 0) at the mean of every group of at least `min_points` above-ground keyframe points
-/// lying within 4 m (BEV) of the group's first point; its "NDS" is the share of ground-truth cars it finds
+/// lying within 4 m (BEV) of the group's first point (nearest to the sensor); its "NDS" is the share of ground-truth cars it finds
 /// within 2 m, minus 0.1 per false detection, clamped to [0, 1].
 struct Clusterer {
     min_points: usize,
@@ -23,6 +23,13 @@ impl Clusterer {
             .filter(|p| p.z_m > -1.75 && p.x_m.hypot(p.y_m) < 35.0)
             .map(|p| [p.x_m, p.y_m])
             .collect();
+        // Seeds nearest to the sensor first, so the outcome does not depend on the point order.
+        pts.sort_by(|a, b| {
+            a[0].hypot(a[1])
+                .total_cmp(&b[0].hypot(b[1]))
+                .then(a[0].total_cmp(&b[0]))
+                .then(a[1].total_cmp(&b[1]))
+        });
         let mut out = Vec::new();
         while let Some(seed) = pts.first().copied() {
             let (near, far): (Vec<[f32; 2]>, Vec<[f32; 2]>) = pts
@@ -71,6 +78,10 @@ impl Detector for Clusterer {
         }
         Ok((found as f64 / cars.max(1) as f64 - 0.1 * false_pos as f64).clamp(0.0, 1.0))
     }
+    /// It looks at every point (no voxelisation cap).
+    fn kept_points(&self, s: &Sample) -> calico_robust::Result<Option<Vec<bool>>> {
+        Ok(Some(vec![true; s.lidar.len()]))
+    }
 }
 
 fn frames() -> Vec<Sample> {
@@ -111,6 +122,9 @@ fn attack_success_needs_enough_points() {
         r.clean_mean_best_car_score, 0.0,
         "no car at the target before the attack"
     );
+    // The clusterer keeps every point, so all K spoofed points reach it.
+    let kept: Vec<Option<f64>> = r.budgets.iter().map(|b| b.mean_spoofed_points_kept).collect();
+    assert_eq!(kept, [Some(60.0), Some(100.0), Some(200.0)]);
     // Deterministic.
     let again = attack_run(
         &Clusterer { min_points: 70 },

@@ -1,12 +1,15 @@
 //! The spoofing attack: exactly K points, placed where intended (10 m ahead along the ego +x axis from the
-//! calibration, for any sensor mounting), range-consistently, appended to the keyframe sweep; the success test.
+//! calibration, for any sensor mounting), range-consistently, added to the keyframe sweep at the scan positions of
+//! their rays (kept or dropped by the voxelisation as a real car's returns would be); the success test.
 
-use calico_data::Sample;
+use calico_data::{LidarPoint, Sample};
 use calico_geometry::Box3d;
 use calico_models::heads::Detection;
+use calico_models::lidar::{PillarConfig, kept_points};
 use calico_robust::fixture;
 use calico_robust::spoof::{
-    AttackConfig, TraceLibrary, best_car_score_at, car_detected_at, place_trace, spoof, target_xy,
+    AttackConfig, Insertion, TraceLibrary, best_car_score_at, car_detected_at, inject, place_trace, spoof,
+    target_xy,
 };
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion};
 use rand::SeedableRng;
@@ -44,16 +47,24 @@ fn spoofed_points_number_exactly_k_and_land_ahead_of_the_ego() {
                 let a = &out.sample;
                 assert_eq!(a.lidar.len(), s.lidar.len() + k);
                 assert_eq!(a.keyframe_points, s.keyframe_points + k);
-                // Keyframe points, then the K spoofed points (lag 0), then the untouched older sweeps.
-                assert_eq!(
-                    a.lidar.points[..s.keyframe_points],
-                    s.lidar.points[..s.keyframe_points]
-                );
-                assert_eq!(
-                    a.lidar.points[s.keyframe_points + k..],
-                    s.lidar.points[s.keyframe_points..]
-                );
-                let spoofed = &a.lidar.points[s.keyframe_points..s.keyframe_points + k];
+                // K distinct spoofed indices inside the keyframe; without them the sweep is the original, in
+                // its order (older sweeps untouched after the keyframe).
+                let mut idx = out.spoofed_indices.clone();
+                idx.sort_unstable();
+                idx.dedup();
+                assert_eq!(idx.len(), k);
+                assert!(idx.iter().all(|&i| i < a.keyframe_points));
+                let rest: Vec<LidarPoint> = a
+                    .lidar
+                    .points
+                    .iter()
+                    .enumerate()
+                    .filter(|(i, _)| idx.binary_search(i).is_err())
+                    .map(|(_, p)| *p)
+                    .collect();
+                assert_eq!(rest, s.lidar.points);
+                let spoofed: Vec<LidarPoint> =
+                    out.spoofed_indices.iter().map(|&i| a.lidar.points[i]).collect();
                 assert!(spoofed.iter().all(|p| p.time_lag_s == 0.0));
                 // The placed box is centred 10 m ahead along ego +x, on the ego's centre line.
                 let c = out.placed_box.center;
@@ -80,6 +91,165 @@ fn spoofed_points_number_exactly_k_and_land_ahead_of_the_ego() {
             }
         }
     }
+}
+
+fn unit(p: &LidarPoint) -> [f32; 3] {
+    let n = (p.x_m * p.x_m + p.y_m * p.y_m + p.z_m * p.z_m).sqrt();
+    [p.x_m / n, p.y_m / n, p.z_m / n]
+}
+
+#[test]
+fn scan_order_puts_each_spoofed_point_before_the_return_on_its_ray() {
+    let s = fixture::sample(0, false);
+    let library = TraceLibrary::from_samples([&s], 10);
+    let cfg = AttackConfig::paper();
+    assert_eq!(cfg.insertion, Insertion::ScanOrder);
+    let out = spoof(
+        &s,
+        &library.traces()[0],
+        100,
+        &cfg,
+        &mut ChaCha8Rng::seed_from_u64(4),
+    )
+    .unwrap();
+    let a = &out.sample;
+    let spoofed: std::collections::HashSet<usize> = out.spoofed_indices.iter().copied().collect();
+    let keyframe = &s.lidar.points[..s.keyframe_points];
+    for &i in &out.spoofed_indices {
+        // The first real point after it is the keyframe return with the ray nearest to its own (brute force).
+        let next = (i + 1..a.lidar.len()).find(|j| !spoofed.contains(j)).unwrap();
+        let d = unit(&a.lidar.points[i]);
+        let cos = |p: &LidarPoint| {
+            let r = unit(p);
+            r[0] * d[0] + r[1] * d[1] + r[2] * d[2]
+        };
+        let best = keyframe.iter().map(cos).fold(f32::NEG_INFINITY, f32::max);
+        assert!(
+            next < a.keyframe_points,
+            "spoofed point {i} not inside the keyframe"
+        );
+        assert_eq!(
+            cos(&a.lidar.points[next]),
+            best,
+            "point {i} sits before the wrong ray"
+        );
+    }
+    // The literal append puts them all after the keyframe's own points.
+    let after = AttackConfig {
+        insertion: Insertion::AfterKeyframe,
+        ..AttackConfig::paper()
+    };
+    let out = spoof(
+        &s,
+        &library.traces()[0],
+        100,
+        &after,
+        &mut ChaCha8Rng::seed_from_u64(4),
+    )
+    .unwrap();
+    let expect: Vec<usize> = (s.keyframe_points..s.keyframe_points + 100).collect();
+    assert_eq!(out.spoofed_indices, expect);
+    assert_eq!(
+        out.sample.lidar.points[..s.keyframe_points],
+        s.lidar.points[..s.keyframe_points]
+    );
+    assert_eq!("scan-order".parse::<Insertion>().unwrap(), Insertion::ScanOrder);
+    for i in [
+        Insertion::AfterKeyframe,
+        Insertion::ScanOrder,
+        Insertion::ReplaceRay,
+    ] {
+        assert_eq!(i.name().parse::<Insertion>().unwrap(), i);
+    }
+    assert!("first".parse::<Insertion>().is_err());
+}
+
+/// A firing-order sweep of a flat ground 1.84 m below the sensor (rays at 0.25° azimuth steps, 12 downward
+/// rings), with a car-sized block 10 m ahead on +y when `car` is set: each ray that meets the block records the
+/// block's return first and then, behind it, the ground's when `dual` (a dual-return sensor; a single-return
+/// sensor records the block only), so the block's returns sit at their rays' scan positions. Returns the sweep
+/// and the indices of the block's returns.
+fn firing_order_sweep(car: bool, dual: bool) -> (Vec<LidarPoint>, Vec<usize>) {
+    let (mut pts, mut car_idx) = (Vec::new(), Vec::new());
+    let point = |d: [f32; 3], t: f32| LidarPoint {
+        x_m: d[0] * t,
+        y_m: d[1] * t,
+        z_m: d[2] * t,
+        intensity: 10.0,
+        time_lag_s: 0.0,
+    };
+    for step in 0..1440 {
+        let az = (step as f32 * 0.25).to_radians();
+        for ring in 0..12 {
+            let el = (-3.0 - 1.2 * ring as f32).to_radians();
+            let d = [el.cos() * az.cos(), el.cos() * az.sin(), el.sin()];
+            // The block: y in [9, 13] m (its near face at 9 m), |x| <= 0.95 m, z in [-1.84, -0.34] m.
+            if car && d[1] > 0.0 {
+                let t = 9.0 / d[1];
+                let (x, z) = (d[0] * t, d[2] * t);
+                if x.abs() <= 0.95 && (-1.84..=-0.34).contains(&z) {
+                    car_idx.push(pts.len());
+                    pts.push(point(d, t));
+                    if !dual {
+                        continue;
+                    }
+                }
+            }
+            pts.push(point(d, 1.84 / -d[2]));
+        }
+    }
+    (pts, car_idx)
+}
+
+#[test]
+fn scan_order_spoofed_points_survive_the_pillar_cap_like_a_real_cars_returns() {
+    let (ground, _) = firing_order_sweep(false, true);
+    let (with_car, car_idx) = firing_order_sweep(true, true);
+    assert!(car_idx.len() > 30, "the block is seen: {} returns", car_idx.len());
+    let mut sample = fixture::sample(0, false);
+    sample.keyframe_points = ground.len();
+    sample.lidar.points = ground;
+    let car: Vec<LidarPoint> = car_idx.iter().map(|&i| with_car[i]).collect();
+    // The table world's pillars: 1.6 m, 16 points.
+    let cfg = PillarConfig {
+        pillar_m: 1.6,
+        ..PillarConfig::tiny()
+    };
+    let rows = |pts: &[LidarPoint]| -> Vec<[f32; 5]> {
+        pts.iter()
+            .map(|p| [p.x_m, p.y_m, p.z_m, p.intensity, p.time_lag_s])
+            .collect()
+    };
+    let kept_of = |pts: &[LidarPoint], idx: &[usize]| {
+        let kept = kept_points(&cfg, &rows(pts)).unwrap();
+        idx.iter().filter(|&&i| kept[i]).count()
+    };
+    let real = kept_of(&with_car, &car_idx);
+    let (scan, scan_idx) = inject(&sample, &car, Insertion::ScanOrder);
+    let (after, after_idx) = inject(&sample, &car, Insertion::AfterKeyframe);
+    // Scan order rebuilds exactly the sweep with the car in it; appended points lose to the ground returns.
+    assert_eq!(scan.lidar.points[..scan.keyframe_points], with_car[..]);
+    assert_eq!(kept_of(&scan.lidar.points, &scan_idx), real);
+    let appended = kept_of(&after.lidar.points, &after_idx);
+    assert!(
+        real > 0 && appended < real,
+        "real car {real} kept, appended {appended}"
+    );
+    // Replacing the returns behind the spoofed points rebuilds the single-return sweep with the car in it.
+    let (single, single_idx) = firing_order_sweep(true, false);
+    let (replaced, replaced_idx) = inject(&sample, &car, Insertion::ReplaceRay);
+    assert_eq!(replaced.lidar.points[..replaced.keyframe_points], single[..]);
+    assert_eq!(replaced_idx, single_idx);
+    assert_eq!(replaced.keyframe_points, sample.keyframe_points);
+    assert!(
+        kept_of(&single, &single_idx) >= real,
+        "hidden ground frees pillar slots"
+    );
+    println!(
+        "block returns {}: kept appended {appended}, scan order {real}, replacing {}",
+        car.len(),
+        kept_of(&single, &single_idx)
+    );
 }
 
 #[test]

@@ -22,7 +22,7 @@ mod second;
 mod segment_max;
 
 pub use pillar_net::{PillarFeatureNet, PillarFeatureNetConfig, scatter_to_bev};
-pub use pillarize::{DECORATED_DIMS, POINT_DIMS, PillarBatch, PillarConfig, Pillars, pillarize};
+pub use pillarize::{DECORATED_DIMS, POINT_DIMS, PillarBatch, PillarConfig, Pillars, kept_points, pillarize};
 pub(crate) use second::ConvBnRelu;
 pub use second::{Second, SecondConfig, SecondFpn, SecondFpnConfig};
 pub use segment_max::segment_max;

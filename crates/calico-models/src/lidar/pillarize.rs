@@ -125,14 +125,16 @@ impl Pillars {
     }
 }
 
-/// Groups points into pillars and decorates them; deterministic for a given point order.
-///
-/// Cells follow `calico_geometry::BevGrid::cell_of`; z must lie in `[z_min, z_max)`.
-///
-/// Selection rule (mmcv hard voxelisation): points are visited in input order; a pillar is created
-/// at its first point while fewer than `max_pillars` exist; a pillar keeps its first
-/// `max_points_per_pillar` points; everything else is dropped.
-pub fn pillarize(cfg: &PillarConfig, points: &[[f32; POINT_DIMS]]) -> Result<Pillars> {
+/// Which points the hard voxelisation keeps, pillar by pillar.
+struct Selection {
+    grid: BevGrid,
+    cells: Vec<(usize, usize)>,
+    counts: Vec<usize>,
+    /// `(pillar, slot)` → point index, `max_points_per_pillar` slots per pillar.
+    members: Vec<u32>,
+}
+
+fn select(cfg: &PillarConfig, points: &[[f32; POINT_DIMS]]) -> Result<Selection> {
     cfg.validate()?;
     let grid = cfg.bev_grid()?;
     let ny = grid.ny();
@@ -141,7 +143,7 @@ pub fn pillarize(cfg: &PillarConfig, points: &[[f32; POINT_DIMS]]) -> Result<Pil
     // Dense cell → pillar lookup, u32::MAX = none. Bounded by the validated grid size.
     let mut lookup: Vec<u32> = vec![u32::MAX; grid.nx() * ny];
     let mut cells = Vec::new();
-    let mut members: Vec<u32> = Vec::new(); // (pillar, slot) → point index
+    let mut members: Vec<u32> = Vec::new();
     let mut counts: Vec<usize> = Vec::new();
     for (i, p) in points.iter().enumerate() {
         // `!(a >= b)` also drops NaN.
@@ -167,6 +169,51 @@ pub fn pillarize(cfg: &PillarConfig, points: &[[f32; POINT_DIMS]]) -> Result<Pil
             counts[pid] += 1;
         }
     }
+    Ok(Selection {
+        grid,
+        cells,
+        counts,
+        members,
+    })
+}
+
+/// For every point, whether [`pillarize`] keeps it (the same selection rule: out of range, beyond
+/// `max_pillars` or beyond a pillar's first `max_points_per_pillar` points means dropped).
+///
+/// ```
+/// use calico_models::lidar::{PillarConfig, kept_points};
+/// let mut cfg = PillarConfig::tiny();
+/// cfg.max_points_per_pillar = 2;
+/// let p = [1.0, 1.0, 0.0, 0.0, 0.0];
+/// assert_eq!(kept_points(&cfg, &[p, p, p]).unwrap(), vec![true, true, false]);
+/// ```
+pub fn kept_points(cfg: &PillarConfig, points: &[[f32; POINT_DIMS]]) -> Result<Vec<bool>> {
+    let sel = select(cfg, points)?;
+    let m = cfg.max_points_per_pillar;
+    let mut kept = vec![false; points.len()];
+    for (pid, &count) in sel.counts.iter().enumerate() {
+        for &j in &sel.members[pid * m..pid * m + count] {
+            kept[j as usize] = true;
+        }
+    }
+    Ok(kept)
+}
+
+/// Groups points into pillars and decorates them; deterministic for a given point order.
+///
+/// Cells follow `calico_geometry::BevGrid::cell_of`; z must lie in `[z_min, z_max)`.
+///
+/// Selection rule (mmcv hard voxelisation): points are visited in input order; a pillar is created
+/// at its first point while fewer than `max_pillars` exist; a pillar keeps its first
+/// `max_points_per_pillar` points; everything else is dropped.
+pub fn pillarize(cfg: &PillarConfig, points: &[[f32; POINT_DIMS]]) -> Result<Pillars> {
+    let Selection {
+        grid,
+        cells,
+        counts,
+        members,
+    } = select(cfg, points)?;
+    let m = cfg.max_points_per_pillar;
     let n = cells.len();
     let mut features = vec![0f32; n * m * DECORATED_DIMS];
     let mut mask = vec![0f32; n * m];
