@@ -40,6 +40,12 @@ pub struct Args {
     /// Table folder (default `runs/table`, or `runs/table-quick`).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Scenes of the generated training world (default 21: 5 % labels is then one scene).
+    #[arg(long)]
+    train_scenes: Option<usize>,
+    /// Scenes of the generated evaluation world (default 5).
+    #[arg(long)]
+    val_scenes: Option<usize>,
     /// Extra overrides of every fine-tune (`--set-finetune train.max_steps=40`).
     #[arg(long = "set-finetune", value_name = "KEY=VALUE")]
     set_finetune: Vec<String>,
@@ -109,6 +115,12 @@ fn table_config(args: &Args) -> anyhow::Result<TableConfig> {
     }
     if let Some(h) = args.head {
         cfg.det_head = h;
+    }
+    if let Some(n) = args.train_scenes {
+        cfg.world.train_scenes = n;
+    }
+    if let Some(n) = args.val_scenes {
+        cfg.world.val_scenes = n;
     }
     cfg.finetune_overrides.extend(args.set_finetune.iter().cloned());
     cfg.pretrain_overrides.extend(args.set_pretrain.iter().cloned());
@@ -217,5 +229,12 @@ mod tests {
         let rows = config(&["--rows", "rand-l,calico"]).unwrap().rows;
         assert_eq!(rows, vec![Row::RandLidar, Row::Calico]);
         assert!(config(&["--rows", "rand-l,simclr"]).is_err());
+        let big = config(&["--train-scenes", "100", "--val-scenes", "20"]).unwrap();
+        assert_eq!((big.world.train_scenes, big.world.val_scenes), (100, 20));
+        assert_eq!(
+            big.world.keyframes_per_scene,
+            TableConfig::tiny().world.keyframes_per_scene
+        );
+        assert!(config(&["--train-scenes", "1"]).is_err(), "validated");
     }
 }

@@ -162,6 +162,16 @@ pub struct TrainConfig {
     /// trained one.
     #[serde(default)]
     pub precise_bn_batches: usize,
+    /// Learning-rate factor of the encoders (`encoders.lidar.*`, `encoders.camera.*`) against the fuser,
+    /// decoder and heads: below 1 keeps pre-trained encoders nearer their initialisation while the randomly
+    /// initialised parts learn (1 = one learning rate for all, BEVFusion's setting and the default; weight
+    /// decay scales with it, as in a PyTorch parameter group).
+    #[serde(default = "unit_lr_scale")]
+    pub encoder_lr_scale: f64,
+}
+
+fn unit_lr_scale() -> f64 {
+    1.0
 }
 
 /// How the finished run is evaluated.
@@ -395,6 +405,7 @@ impl FinetuneConfig {
                 max_steps: None,
                 checkpoint_every_steps: 20,
                 precise_bn_batches: 16,
+                encoder_lr_scale: 1.0,
             },
             eval: EvalConfig {
                 batch_size: 2,
@@ -436,6 +447,7 @@ impl FinetuneConfig {
                 max_steps: None,
                 checkpoint_every_steps: 500,
                 precise_bn_batches: 0,
+                encoder_lr_scale: 1.0,
             },
             eval: EvalConfig {
                 batch_size: 4,
@@ -593,6 +605,9 @@ impl FinetuneConfig {
                 "train.epochs, train.batch_size, train.checkpoint_every_steps, eval.batch_size must be >= 1",
             );
         }
+        if !(t.encoder_lr_scale.is_finite() && t.encoder_lr_scale >= 0.0) {
+            return bad("train.encoder_lr_scale must be a finite number >= 0");
+        }
         if self.data.format == DatasetKind::Waymo && self.task == Task::Segmentation {
             return bad(
                 "task seg is not available for data.format waymo: the Waymo Open Dataset has no map to \
@@ -690,6 +705,24 @@ mod tests {
                 .is_err()
         );
         assert!(FinetuneConfig::tiny().with_overrides(&["fraction=0"]).is_err());
+        // The encoders' learning-rate factor: 1 by default and for configs written before it existed.
+        assert_eq!(FinetuneConfig::tiny().train.encoder_lr_scale, 1.0);
+        let text = FinetuneConfig::tiny()
+            .to_toml()
+            .unwrap()
+            .replace("encoder_lr_scale = 1.0\n", "");
+        assert!(!text.contains("encoder_lr_scale"));
+        let old = FinetuneConfig::from_toml_str(&text, Path::new("old.toml")).unwrap();
+        assert_eq!(old.train.encoder_lr_scale, 1.0);
+        let low = FinetuneConfig::tiny()
+            .with_overrides(&["train.encoder_lr_scale=0.1"])
+            .unwrap();
+        assert_eq!(low.train.encoder_lr_scale, 0.1);
+        assert!(
+            FinetuneConfig::tiny()
+                .with_overrides(&["train.encoder_lr_scale=-1.0"])
+                .is_err()
+        );
         assert_eq!("segmentation".parse::<Task>().unwrap(), Task::Segmentation);
         assert!("cls".parse::<Task>().is_err());
         assert_eq!(parse_modality("fusion").unwrap(), Modality::Fusion);

@@ -151,6 +151,9 @@ pub fn run(
     let (last, fin) = (ctx.dir.checkpoint_path("last"), ctx.dir.checkpoint_path("final"));
     let net = Network::new(cfg)?;
     let mut opt = AdamW::new(&net.varmap, cfg.train.optim.clone())?;
+    for prefix in [crate::LIDAR_PREFIX, crate::CAMERA_PREFIX] {
+        opt.set_lr_scale(prefix, cfg.train.encoder_lr_scale)?;
+    }
     let mut init = None;
     let start = if fin.exists() {
         LoadedCheckpoint::read(&fin, &net.device)?.restore_model(&net.varmap)?;

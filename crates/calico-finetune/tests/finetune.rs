@@ -363,3 +363,37 @@ fn the_default_pretraining_encoders_fit_the_tiny_fusion_finetune() {
         );
     }
 }
+
+#[test]
+fn encoder_lr_scale_zero_keeps_the_pretrained_encoder_and_trains_the_rest() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut cfg = small(Task::Detection, Modality::Lidar);
+    let run = tmp.path().join("pretrain-prc");
+    fake_pretrain_run(&run, &cfg);
+    cfg.init = Some(run.clone());
+    cfg.train.max_steps = Some(2);
+    cfg.train.encoder_lr_scale = 0.0;
+    let dir = tmp.path().join("frozen");
+    let skip = RunOptions {
+        skip_eval: true,
+        ..Default::default()
+    };
+    calico_finetune::run(&cfg, &dir, &skip, &mut Silent).unwrap();
+    let init = Network::new(&cfg).unwrap();
+    load_init(&init, &cfg, &run).unwrap();
+    let fin = LoadedCheckpoint::read(&dir.join("checkpoints/final.safetensors"), &Device::Cpu).unwrap();
+    let (mut kept, mut trained) = (0, 0);
+    for (name, v) in named_vars(&init.varmap) {
+        if calico_models::nn::is_running_stat(&name) {
+            continue;
+        }
+        let now = values(fin.tensor(&format!("model.{name}")).unwrap());
+        if name.starts_with(LIDAR_PREFIX) {
+            assert_eq!(now, values(v.as_tensor()), "{name} moved at scale 0");
+            kept += 1;
+        } else {
+            trained += usize::from(now != values(v.as_tensor()));
+        }
+    }
+    assert!(kept > 10 && trained > 10, "{kept} kept, {trained} trained");
+}

@@ -59,6 +59,8 @@ struct Slot {
     var: Var,
     m: Tensor,
     v: Tensor,
+    /// Factor of the step's learning rate for this variable (a PyTorch parameter group's `lr`).
+    lr_scale: f64,
 }
 
 /// AdamW over the variables of a [`VarMap`], in the order of their names (deterministic).
@@ -86,7 +88,13 @@ impl AdamW {
             .map(|(name, var)| {
                 let m = var.as_tensor().zeros_like()?;
                 let v = var.as_tensor().zeros_like()?;
-                Ok(Slot { name, var, m, v })
+                Ok(Slot {
+                    name,
+                    var,
+                    m,
+                    v,
+                    lr_scale: 1.0,
+                })
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(Self { cfg, slots, step: 0 })
@@ -100,6 +108,23 @@ impl AdamW {
     /// The configuration.
     pub fn config(&self) -> &AdamWConfig {
         &self.cfg
+    }
+
+    /// Scales the learning rate (and so the decoupled weight decay) of every variable whose name starts with
+    /// `prefix` by `scale` from now on; the number of variables affected. Not part of the saved state: a
+    /// resumed run sets it again from its config.
+    pub fn set_lr_scale(&mut self, prefix: &str, scale: f64) -> Result<usize> {
+        if !(scale.is_finite() && scale >= 0.0) {
+            return Err(Error::InvalidArgument(format!(
+                "learning-rate scale {scale} of {prefix:?} must be finite and >= 0"
+            )));
+        }
+        let mut n = 0;
+        for slot in self.slots.iter_mut().filter(|s| s.name.starts_with(prefix)) {
+            slot.lr_scale = scale;
+            n += 1;
+        }
+        Ok(n)
     }
 
     /// One update with learning rate `lr` from the gradients in `grads`. Variables without a gradient are left
@@ -127,11 +152,12 @@ impl AdamW {
         let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
         let bias1 = 1.0 - b1.powi(t);
         let bias2 = 1.0 - b2.powi(t);
-        let decay = 1.0 - lr * self.cfg.weight_decay;
         for slot in &mut self.slots {
             let Some(g) = grads.get(slot.var.as_tensor()) else {
                 continue;
             };
+            let lr = lr * slot.lr_scale;
+            let decay = 1.0 - lr * self.cfg.weight_decay;
             let g = if clip < 1.0 {
                 g.affine(clip, 0.0)?
             } else {

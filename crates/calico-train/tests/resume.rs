@@ -176,3 +176,63 @@ fn plots_a_png() {
     let bytes = std::fs::read(&path).unwrap();
     assert_eq!(&bytes[1..4], b"PNG");
 }
+
+/// A learning-rate scale of `s` on a group moves its variables `s` times as far in the first step (the
+/// AdamW update of step 1 does not depend on the learning rate; the decoupled decay scales with it too).
+#[test]
+fn lr_scale_moves_a_group_proportionally_and_zero_freezes_it() {
+    let device = Device::Cpu;
+    let cfg = AdamWConfig {
+        weight_decay: 0.1,
+        ..AdamWConfig::calico_pretrain()
+    };
+    let mut deltas = Vec::new();
+    for scale in [1.0, 0.25, 0.0] {
+        let s = setup();
+        let before: Vec<Vec<f32>> = calico_train::named_vars(&s.varmap)
+            .iter()
+            .map(|(_, v)| v.as_tensor().flatten_all().unwrap().to_vec1().unwrap())
+            .collect();
+        let mut opt = AdamW::new(&s.varmap, cfg.clone()).unwrap();
+        assert_eq!(
+            opt.set_lr_scale("fc1.", scale).unwrap(),
+            2,
+            "fc1.weight and fc1.bias"
+        );
+        let x = Tensor::from_vec(
+            (0..16 * 4).map(|i| (i as f32 * 0.37).sin()).collect(),
+            (16, 4),
+            &device,
+        )
+        .unwrap();
+        let loss = s.model.forward(&x).unwrap().sqr().unwrap().mean_all().unwrap();
+        opt.step(&loss.backward().unwrap(), 1e-2).unwrap();
+        let d: Vec<(String, f32)> = calico_train::named_vars(&s.varmap)
+            .iter()
+            .zip(&before)
+            .map(|((name, v), b)| {
+                let now: Vec<f32> = v.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+                let moved = now.iter().zip(b).map(|(a, b)| (a - b).abs()).sum::<f32>();
+                (name.clone(), moved)
+            })
+            .collect();
+        deltas.push(d);
+    }
+    for (i, (name, full)) in deltas[0].iter().enumerate() {
+        let (quarter, frozen) = (deltas[1][i].1, deltas[2][i].1);
+        assert!(*full > 0.0, "{name} moved");
+        if name.starts_with("fc1.") {
+            assert!(
+                (quarter / full - 0.25).abs() < 1e-3,
+                "{name}: {quarter} vs {full}"
+            );
+            assert_eq!(frozen, 0.0, "{name} frozen at scale 0");
+        } else {
+            assert_eq!((quarter, frozen), (*full, *full), "{name} is not in the group");
+        }
+    }
+    let s = setup();
+    let mut opt = AdamW::new(&s.varmap, cfg).unwrap();
+    assert!(opt.set_lr_scale("fc1.", -1.0).is_err());
+    assert!(opt.set_lr_scale("fc1.", f64::NAN).is_err());
+}
