@@ -12,6 +12,7 @@ use calico_data::DatasetKind;
 use calico_geometry::BevAugmentationConfig;
 use calico_geometry::camera::{ImageAugMode, ImageAugmentationConfig};
 use calico_models::config::{BevFusionConfig, DetectionHead, DetectionHeadKind, Modality, NUSCENES_CLASSES};
+use calico_models::fuser::FuserInit;
 use calico_models::heads::SegmentationHeadConfig;
 use calico_models::lidar::OutGrid;
 use calico_pretrain::DeviceSpec;
@@ -215,13 +216,27 @@ pub struct FinetuneConfig {
 /// The paper's PointPillars tables most likely use CenterPoint too (spec §2). `--head transfusion` switches.
 pub const TINY_DETECTION_HEAD: DetectionHeadKind = DetectionHeadKind::CenterPoint;
 
+/// How the tiny preset's fusion fuser starts: [`FuserInit::PassThrough`], the identity on the LiDAR map. On the
+/// long 5 % detection table (README; 3 seeds) it lifts CALICO from NDS / mAP 10.6 / 7.3 with BEVFusion's random
+/// fuser to 11.8 / 8.2, level with the LiDAR-only PRC detector (11.8 / 8.7); the nuscenes preset keeps
+/// BEVFusion's random init (not measured there; `--set model.fuser.init=pass-through`).
+pub const TINY_FUSER_INIT: FuserInit = FuserInit::PassThrough;
+
 /// The tiny model of `task` and `modality`: calico-models' tiny encoders (LiDAR 96 ch @ 128x128, 0.8 m;
-/// camera 16 ch on the same grid), tiny decoder, and a [`TINY_DETECTION_HEAD`] head or a 100x100 @ 1 m map
+/// camera 16 ch on the same grid), for fusion its tiny ConvFuser 16 + 96 -> 64 started as
+/// [`TINY_FUSER_INIT`] (a fuser that keeps the LiDAR width, 16 + 96 -> 96 like BEVFusion's 256 -> 256, was
+/// measured no better: README), the tiny decoder, and a [`TINY_DETECTION_HEAD`] head or a 100x100 @ 1 m map
 /// head.
 pub fn tiny_model(task: Task, modality: Modality) -> Result<BevFusionConfig> {
     let mut cfg = match modality {
         Modality::Lidar => BevFusionConfig::tiny_lidar(NUSCENES_CLASSES.len()),
-        Modality::Fusion => BevFusionConfig::tiny(NUSCENES_CLASSES.len()),
+        Modality::Fusion => {
+            let mut c = BevFusionConfig::tiny(NUSCENES_CLASSES.len());
+            if let Some(f) = c.fuser.as_mut() {
+                f.init = TINY_FUSER_INIT;
+            }
+            c
+        }
         Modality::Camera => {
             let mut c = BevFusionConfig::tiny(NUSCENES_CLASSES.len());
             c.modality = Modality::Camera;
@@ -775,5 +790,18 @@ mod tests {
             DetectionHeadKind::CenterPoint
         );
         assert!("fcos".parse::<DetectionHeadKind>().is_err());
+    }
+
+    #[test]
+    fn tiny_fusion_starts_with_the_pass_through_fuser_and_old_configs_stay_random() {
+        let cfg = FinetuneConfig::preset(Preset::Tiny, Task::Detection, Modality::Fusion).unwrap();
+        assert_eq!(cfg.model.fuser.as_ref().map(|f| f.init), Some(TINY_FUSER_INIT));
+        let text = cfg.to_toml().unwrap();
+        assert!(text.contains("init = \"pass-through\""), "{text}");
+        let old = text.replace("init = \"pass-through\"\n", "");
+        let back = FinetuneConfig::from_toml_str(&old, Path::new("old.toml")).unwrap();
+        assert_eq!(back.model.fuser.map(|f| f.init), Some(FuserInit::Random));
+        let n = FinetuneConfig::preset(Preset::Nuscenes, Task::Detection, Modality::Fusion).unwrap();
+        assert_eq!(n.model.fuser.map(|f| f.init), Some(FuserInit::Random));
     }
 }

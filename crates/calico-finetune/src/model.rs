@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use calico_models::config::Modality;
-use calico_models::model::{BevFusion, BevFusionInput, BevFusionOutput, seeded_var_builder};
+use calico_models::model::{BevFusion, BevFusionInput, BevFusionOutput};
 use calico_pretrain::{PretrainConfig, Stage};
 use calico_train::{LoadedCheckpoint, named_vars};
 use candle_core::{DType, Device, Tensor};
@@ -71,8 +71,7 @@ impl Network {
     pub fn new(cfg: &FinetuneConfig) -> Result<Self> {
         let device = cfg.device.device()?;
         let varmap = VarMap::new();
-        let vb = seeded_var_builder(&varmap, cfg.seed, DType::F32, &device);
-        let model = BevFusion::new(&cfg.model, vb)?;
+        let model = BevFusion::new_seeded(&cfg.model, &varmap, cfg.seed, DType::F32, &device)?;
         Ok(Self {
             model,
             varmap,

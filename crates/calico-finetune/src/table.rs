@@ -547,10 +547,19 @@ fn run_cell(
     observer: &mut dyn TableObserver,
 ) -> Result<CellResult> {
     let dir = cell_dir(out, row, task, fraction, seed);
+    let fcfg = cfg.finetune_config(out, row, task, fraction, seed)?;
     if let Some(r) = CellResult::read(&dir, row, task, fraction, seed)? {
+        // A finished cell counts only if it ran this table's config (the presets may have changed since).
+        if !same_run(&FinetuneConfig::load(&dir.join("config.toml"))?, &fcfg) {
+            return Err(Error::Run {
+                path: dir,
+                reason: "holds a finished cell whose config.toml differs from this table's (the presets \
+                         changed since it ran); move the cell away or pick another --out"
+                    .into(),
+            });
+        }
         return Ok(r);
     }
-    let fcfg = cfg.finetune_config(out, row, task, fraction, seed)?;
     let options = RunOptions {
         resume: true,
         ..Default::default()
@@ -570,6 +579,20 @@ fn run_cell(
         s.eval_wall_s,
         s.last_loss,
     ))
+}
+
+/// Whether two fine-tune configs describe the same run: equal once their dataset and pre-training paths are
+/// resolved (a cell fine-tuned with `--config` records absolute paths, the table relative ones).
+fn same_run(a: &FinetuneConfig, b: &FinetuneConfig) -> bool {
+    let resolved = |c: &FinetuneConfig| {
+        let canon = |p: &Path| std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf());
+        let mut c = c.clone();
+        c.data.root = canon(&c.data.root);
+        c.data.eval_root = c.data.eval_root.as_deref().map(canon);
+        c.init = c.init.as_deref().map(canon);
+        c
+    };
+    a == b || resolved(a) == resolved(b)
 }
 
 /// The `(NDS, mAP)` or mIoU of an outcome, as table values.

@@ -397,3 +397,32 @@ fn encoder_lr_scale_zero_keeps_the_pretrained_encoder_and_trains_the_rest() {
     }
     assert!(kept > 10 && trained > 10, "{kept} kept, {trained} trained");
 }
+
+#[test]
+fn the_fine_tune_network_starts_with_the_fuser_its_config_names() {
+    use calico_models::fuser::FuserInit;
+    let mut cfg = small(Task::Segmentation, Modality::Fusion);
+    cfg.model.camera = Some(small_camera());
+    cfg.data.image_train.final_size_wh_px = [88, 32];
+    cfg.data.image_test.final_size_wh_px = [88, 32];
+    for init in [FuserInit::Random, FuserInit::PassThrough] {
+        cfg.model.fuser.as_mut().unwrap().init = init;
+        cfg.validate().unwrap();
+        let net = calico_finetune::Network::new(&cfg).unwrap();
+        let w: Vec<f32> = net.varmap.data().lock().unwrap()["fuser.0.weight"]
+            .as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let f = cfg.model.fuser.as_ref().unwrap();
+        let (cam, row) = (f.in_channels[0], f.in_channels.iter().sum::<usize>() * 9);
+        for o in 0..f.out_channels {
+            let nonzero: Vec<usize> = (0..row).filter(|&j| w[o * row + j] != 0.0).collect();
+            match init {
+                FuserInit::PassThrough => assert_eq!(nonzero, vec![(cam + o) * 9 + 4], "row {o}"),
+                FuserInit::Random => assert!(nonzero.len() > row / 2, "row {o}: {} non-zero", nonzero.len()),
+            }
+        }
+    }
+}

@@ -1,5 +1,6 @@
 //! `cargo xtask table --quick` as a library call: worlds, every pre-training method, 16 cells, the reports, and
-//! a second call that finds everything cached. Ignored by default: it takes about a minute on two idle cores
+//! a second call that finds everything cached (ignored by default); a finished cell whose config is not the
+//! table's is refused. The whole table is ignored by default: it takes about a minute on two idle cores
 //! and several under load (run with `cargo test -p calico-finetune --test table_quick -- --ignored`).
 
 use calico_finetune::table::{TableConfig, TableObserver, run_table};
@@ -35,4 +36,47 @@ fn quick_table_runs_end_to_end_and_caches_cells() {
     let mut other = cfg.clone();
     other.seeds = vec![5];
     assert!(run_table(&other, dir.path(), &mut Quiet).is_err());
+}
+
+#[test]
+fn a_finished_cell_with_another_config_is_refused_not_reused() {
+    use calico_finetune::table::Row;
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = TableConfig {
+        rows: vec![Row::RandLidar],
+        tasks: vec![calico_finetune::Task::Detection],
+        ..TableConfig::quick()
+    };
+    let first = run_table(&cfg, dir.path(), &mut Quiet).unwrap();
+    assert_eq!(first.cells.len(), 1);
+    let cell = std::fs::read_dir(dir.path().join("cells"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    // Cached while its config is the table's.
+    let again = run_table(&cfg, dir.path(), &mut Quiet).unwrap();
+    assert_eq!(again.cells[0].nds, first.cells[0].nds);
+    assert!(again.finetune_s < 1.0, "{again:?}");
+    // The same folders spelt another way (as `cargo xtask finetune --config` records them) are the same run.
+    let path = cell.join("config.toml");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let spelt = dir.path().display().to_string();
+    assert!(text.contains(&spelt), "{text}");
+    let other = text.replace(&spelt, &format!("{spelt}/cells/.."));
+    assert_ne!(other, text);
+    std::fs::write(&path, &other).unwrap();
+    assert_eq!(
+        run_table(&cfg, dir.path(), &mut Quiet).unwrap().cells[0].nds,
+        first.cells[0].nds
+    );
+    // A cell that ran another config (as after a preset change) is an error naming it, and is kept.
+    std::fs::write(&path, text.replace("max_steps = 2", "max_steps = 3")).unwrap();
+    let err = run_table(&cfg, dir.path(), &mut Quiet).unwrap_err().to_string();
+    assert!(
+        err.contains(&cell.display().to_string()) && err.contains("differs"),
+        "{err}"
+    );
+    assert!(cell.join("summary.json").is_file());
 }

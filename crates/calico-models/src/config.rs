@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::camera::CameraEncoderConfig;
 use crate::decoder::{BevDecoderConfig, nuscenes_decoder};
-use crate::fuser::ConvFuserConfig;
+use crate::fuser::{ConvFuserConfig, FuserInit};
 use crate::heads::{CenterPointConfig, SegmentationHeadConfig, TransFusionConfig};
 use crate::lidar::{BevBackboneConfig, LidarEncoderConfig, OutGrid, SecondConfig, SecondFpnConfig};
 use crate::{Error, Result};
@@ -176,6 +176,7 @@ impl BevFusionConfig {
         let fuser = ConvFuserConfig {
             in_channels: vec![cam_c, lidar.out_channels()],
             out_channels: 256,
+            init: FuserInit::Random,
         };
         let decoder = nuscenes_decoder();
         let c = decoder.neck.total_out_channels();
@@ -241,6 +242,7 @@ impl BevFusionConfig {
         let fuser = ConvFuserConfig {
             in_channels: vec![cam_c, lidar.out_channels()],
             out_channels: 64,
+            init: FuserInit::Random,
         };
         let decoder = tiny_decoder(64);
         let c = decoder.neck.total_out_channels();

@@ -1,12 +1,35 @@
 //! ConvFuser: concatenate the camera and LiDAR BEV maps and mix them with a 3×3 conv
 //! (BEVFusion `fusers/conv.py`, Liu et al., "BEVFusion", ICRA 2023).
 
-use candle_core::Tensor;
-use candle_nn::{Conv2dConfig, VarBuilder};
+use candle_core::{DType, Tensor};
+use candle_nn::{Conv2dConfig, VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
 use crate::lidar::ConvBnRelu;
 use crate::{Error, Result};
+
+/// How the fuser's conv weight starts.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FuserInit {
+    /// Kaiming-uniform, like every conv (BEVFusion).
+    #[default]
+    Random,
+    /// The last input (the LiDAR map, in BEVFusion's order) passes through: output channel `o <
+    /// min(out, c_last)` starts as the centre tap `1` on input channel `o` of the last input and `0` on
+    /// every other input channel and tap, so at the first step the fused map is `ReLU(BN(lidar))`
+    /// whatever the camera says (a LiDAR-only detector with one more BN + ReLU) and the camera weights
+    /// grow from zero (they get gradients at once: their inputs are non-zero). Output channels past
+    /// `c_last` keep their random weights. Applied by [`ConvFuserConfig::apply_init`] (which [`crate::model::BevFusion::new_seeded`] calls).
+    PassThrough,
+}
+
+impl FuserInit {
+    /// Whether this is [`FuserInit::Random`] (the default, not written to configs).
+    pub fn is_random(&self) -> bool {
+        *self == Self::Random
+    }
+}
 
 /// ConvFuser configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -16,6 +39,9 @@ pub struct ConvFuserConfig {
     pub in_channels: Vec<usize>,
     /// Output channels.
     pub out_channels: usize,
+    /// How the conv weight starts (default random; configs without the key read as random).
+    #[serde(default, skip_serializing_if = "FuserInit::is_random")]
+    pub init: FuserInit,
 }
 
 impl ConvFuserConfig {
@@ -24,7 +50,51 @@ impl ConvFuserConfig {
         Self {
             in_channels: vec![80, 256],
             out_channels: 256,
+            init: FuserInit::Random,
         }
+    }
+
+    /// The conv weight `(out, Σ in, 3, 3)` of [`FuserInit::PassThrough`], row-major, from the random
+    /// weight `random` (whose rows past the last input's width are kept).
+    pub fn pass_through_weight(&self, random: &[f32]) -> Result<Vec<f32>> {
+        let c_in: usize = self.in_channels.iter().sum();
+        let row = c_in * 9;
+        if random.len() != self.out_channels * row {
+            return Err(Error::InvalidArgument(format!(
+                "conv fuser: weight of {} values for {:?} -> {} channels (3x3)",
+                random.len(),
+                self.in_channels,
+                self.out_channels
+            )));
+        }
+        let c_last = self.in_channels.last().copied().unwrap_or(0);
+        let offset = c_in - c_last;
+        let mut w = random.to_vec();
+        for (o, r) in w.chunks_mut(row).enumerate().take(c_last.min(self.out_channels)) {
+            r.iter_mut().for_each(|v| *v = 0.0);
+            r[(offset + o) * 9 + 4] = 1.0; // centre tap (ky, kx) = (1, 1)
+        }
+        Ok(w)
+    }
+
+    /// Applies [`ConvFuserConfig::init`] to the fuser's conv weight, the variable `weight_name` of
+    /// `varmap` (built at random by [`ConvFuser::new`]); nothing to do for [`FuserInit::Random`].
+    pub fn apply_init(&self, varmap: &VarMap, weight_name: &str) -> Result<()> {
+        if self.init == FuserInit::Random {
+            return Ok(());
+        }
+        let data = varmap
+            .data()
+            .lock()
+            .map_err(|_| Error::InvalidArgument("var map lock poisoned".into()))?;
+        let var = data.get(weight_name).ok_or_else(|| {
+            Error::InvalidArgument(format!("conv fuser: no variable {weight_name} to initialise"))
+        })?;
+        let t = var.as_tensor();
+        let random: Vec<f32> = t.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
+        let w = self.pass_through_weight(&random)?;
+        var.set(&Tensor::from_vec(w, t.shape(), t.device())?.to_dtype(t.dtype())?)?;
+        Ok(())
     }
 }
 

@@ -21,6 +21,9 @@ use crate::heads::{
 use crate::lidar::{LidarEncoder, OutGrid, POINT_DIMS};
 use crate::{Error, Result};
 
+/// The fuser's conv weight (what [`crate::fuser::FuserInit::PassThrough`] sets).
+pub const FUSER_WEIGHT: &str = "fuser.0.weight";
+
 /// Sensor inputs of a batch.
 #[derive(Debug, Clone, Copy)]
 pub struct BevFusionInput<'a> {
@@ -119,8 +122,37 @@ fn same_grid(a: &OutGrid, b: &OutGrid) -> bool {
 }
 
 impl BevFusion {
-    /// Builds every module under `vb` with BEVFusion's key layout.
+    /// Builds the model in `varmap` with weights drawn from `seed` ([`seeded_var_builder`]) and applies
+    /// the initialisations that need the variables themselves ([`crate::fuser::FuserInit::PassThrough`]). What the
+    /// fine-tuning uses; same seed → same weights.
+    pub fn new_seeded(
+        cfg: &BevFusionConfig,
+        varmap: &VarMap,
+        seed: u64,
+        dtype: DType,
+        dev: &Device,
+    ) -> Result<Self> {
+        let model = Self::build(cfg, seeded_var_builder(varmap, seed, dtype, dev))?;
+        if let Some(f) = &cfg.fuser {
+            f.apply_init(varmap, FUSER_WEIGHT)?;
+        }
+        Ok(model)
+    }
+
+    /// Builds every module under `vb` with BEVFusion's key layout, every weight at its module's random
+    /// initialisation. A [`crate::fuser::FuserInit::PassThrough`] fuser is refused (it needs the variables:
+    /// [`BevFusion::new_seeded`]), so a config never silently gets another initialisation than it names.
     pub fn new(cfg: &BevFusionConfig, vb: VarBuilder) -> Result<Self> {
+        if cfg.fuser.as_ref().is_some_and(|f| !f.init.is_random()) {
+            return Err(Error::InvalidArgument(
+                "model config: fuser.init = pass-through needs BevFusion::new_seeded (it sets the variables)"
+                    .into(),
+            ));
+        }
+        Self::build(cfg, vb)
+    }
+
+    fn build(cfg: &BevFusionConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
         let lidar = cfg
             .lidar

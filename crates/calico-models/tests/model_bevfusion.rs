@@ -25,6 +25,7 @@ fn fuser_and_decoder_every_var() {
         &ConvFuserConfig {
             in_channels: vec![3, 5],
             out_channels: 8,
+            init: Default::default(),
         },
         vb.pp("fuser"),
     )

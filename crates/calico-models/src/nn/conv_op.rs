@@ -7,14 +7,16 @@
 //! `K = c_in·kh·kw`, written straight into the NCHW output by the `gemm` crate (AVX-512 kernels,
 //! rayon threads), the bias pre-filled into the output. The backward is two custom ops:
 //! `dW = Σ_b gy_b · cols_bᵀ` (the columns are recomputed, nothing is kept between forward and
-//! backward; the bias gradient is a row sum of `gy`) and `dx = col2im(Wᵀ · gy_b)`. A 1x1 stride-1
+//! backward; `dW` is accumulated column-major, so the GEMM packs the `c_out x t` gradient tile
+//! instead of the 9·c_in x t columns, 9 % of the tiny training step before; the bias gradient is a
+//! row sum of `gy`) and `dx = col2im(Wᵀ · gy_b)`. A 1x1 stride-1
 //! unpadded conv skips `im2col`/`col2im` (the input *is* the column matrix). `im2col` and `col2im`
 //! are parallel over input planes (race-free, deterministic). f32 and f64.
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::gemm::{MatRef, Real, in_pool, matmul};
+use super::gemm::{MatRef, Real, in_pool, matmul, matmul_strided};
 
 /// Geometry of a conv window (dilation 1, one group).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -281,6 +283,9 @@ impl ConvGeom {
         let (k, n, plane) = (d.k(self), d.n(), d.c * d.h * d.w);
         let mut out = vec![T::zero(); d.co * k + if with_bias { d.co } else { 0 }];
         let (dw, db) = out.split_at_mut(d.co * k);
+        // dW is accumulated column-major (`dwt[i·c_out + o]`) so that the GEMM packs the small `gy`
+        // tile rather than the column matrix (see `matmul_strided`), then transposed into `dw`.
+        let mut dwt = vec![T::zero(); d.co * k];
         T::with_scratch(self.scratch_len(d), |col| {
             let mut first = true;
             for bi in 0..d.b {
@@ -299,7 +304,8 @@ impl ConvGeom {
                         rs: n,
                         cs: 1,
                     };
-                    matmul(d.co, k, t, g, MatRef::transposed(cols, t), dw, k, !first)?;
+                    let cols_t = MatRef::transposed(cols, t);
+                    matmul_strided(d.co, k, t, g, cols_t, &mut dwt, (1, d.co), !first)?;
                     first = false;
                 }
                 if with_bias {
@@ -310,6 +316,11 @@ impl ConvGeom {
             }
             Ok::<(), candle_core::Error>(())
         })?;
+        dw.par_chunks_mut(k).enumerate().for_each(|(o, row)| {
+            for (i, v) in row.iter_mut().enumerate() {
+                *v = dwt[i * d.co + o];
+            }
+        });
         Ok(out)
     }
 

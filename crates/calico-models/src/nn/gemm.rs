@@ -116,10 +116,30 @@ pub(crate) fn matmul<T: Real>(
     c_rs: usize,
     accumulate: bool,
 ) -> candle_core::Result<()> {
-    let c_fits = m == 0 || n == 0 || (c_rs >= n && (m - 1) * c_rs + n <= c.len());
+    matmul_strided(m, n, k, a, b, c, (c_rs, 1), accumulate)
+}
+
+/// [`matmul`] into a `c` with strides `(rs, cs)`: row-major (`cs == 1`, `rs >= n`) or column-major
+/// (`rs == 1`, `cs >= m`), so no two elements share an address. The `gemm` crate packs its left
+/// operand unless it is contiguous along the rows of `c`; a column-major `c` turns the product around
+/// so that the smaller operand is the one packed (the conv weight gradient, `dW = gy · colsᵀ`: `gy` is
+/// `c_out x t`, the columns `c_in·9 x t`).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn matmul_strided<T: Real>(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: MatRef<'_, T>,
+    b: MatRef<'_, T>,
+    c: &mut [T],
+    (c_rs, c_cs): (usize, usize),
+    accumulate: bool,
+) -> candle_core::Result<()> {
+    let layout_ok = (c_cs == 1 && c_rs >= n) || (c_rs == 1 && c_cs >= m);
+    let c_fits = m == 0 || n == 0 || (layout_ok && (m - 1) * c_rs + (n - 1) * c_cs < c.len());
     if !(a.fits(m, k) && b.fits(k, n) && c_fits) {
         candle_core::bail!(
-            "gemm: operands of {} / {} / {} elements do not hold ({m}x{k}) ({k}x{n}) ({m}x{n}, row stride {c_rs})",
+            "gemm: operands of {} / {} / {} elements do not hold ({m}x{k}) ({k}x{n}) ({m}x{n}, strides {c_rs}, {c_cs})",
             a.data.len(),
             b.data.len(),
             c.len()
@@ -130,24 +150,27 @@ pub(crate) fn matmul<T: Real>(
     }
     if k == 0 {
         if !accumulate {
-            c.chunks_mut(c_rs)
-                .take(m)
-                .for_each(|row| row[..n].iter_mut().for_each(|v| *v = T::zero()));
+            for i in 0..m {
+                for j in 0..n {
+                    c[i * c_rs + j * c_cs] = T::zero();
+                }
+            }
         }
         return Ok(());
     }
     let one = T::from_f64(1.0);
     // SAFETY: `fits` / `c_fits` checked above that every element `(i, j)` the strides address
-    // (i < rows, j < cols) lies inside `a.data`, `b.data` and `c` (destination element `(i, j)` at
-    // `i * c_rs + j`, column stride 1). The slices outlive the call; `c` is borrowed mutably, so it
-    // does not alias `a` or `b`.
+    // (i < rows, j < cols) lies inside `a.data`, `b.data` and `c`, and `layout_ok` that distinct
+    // destination elements have distinct addresses (row- or column-major with a stride at least the
+    // other dimension). The slices outlive the call; `c` is borrowed mutably, so it does not alias
+    // `a` or `b`.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
             c.as_mut_ptr(),
-            1,
+            c_cs as isize,
             c_rs as isize,
             accumulate,
             a.data.as_ptr(),
@@ -209,6 +232,18 @@ mod tests {
         );
         let (a_ref, b_ref) = (MatRef::rows(&a, k), MatRef::transposed(&bt, k));
         assert!(matmul(m, n, k, a_ref, b_ref, &mut c, n + 1, false).is_err());
+        // Column-major destination, accumulated: the same product, transposed in memory.
+        let mut ct = vec![0.5; m * n];
+        matmul_strided(m, n, k, a_ref, b_ref, &mut ct, (1, m), true)?;
+        for i in 0..m {
+            for j in 0..n {
+                let want: f64 = 0.5 + (0..k).map(|l| a[i * k + l] * bt[j * k + l]).sum::<f64>();
+                assert!((ct[j * m + i] - want).abs() < 1e-12);
+            }
+        }
+        // Overlapping or out-of-range destination strides are refused.
+        assert!(matmul_strided(m, n, k, a_ref, b_ref, &mut ct, (1, 1), false).is_err());
+        assert!(matmul_strided(m, n, k, a_ref, b_ref, &mut ct, (1, m + 1), false).is_err());
         Ok(())
     }
 }
