@@ -22,6 +22,17 @@ fn var(vm: &VarMap, name: &str) -> Vec<f32> {
     data[name].as_tensor().flatten_all().unwrap().to_vec1().unwrap()
 }
 
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap()
+}
+
 /// Train-mode BN with γ = 1, β = 0, eps 1e-3 (the fuser's initial BN), then ReLU, per channel of `x (b, c, h, w)`.
 fn relu_bn(x: &Tensor) -> Tensor {
     let mean = x
@@ -60,29 +71,14 @@ fn pass_through_fuser_ignores_the_camera_at_first_and_still_learns_it() {
     // The first 4 output channels are ReLU(BN(lidar)) exactly whatever the camera input.
     let want = relu_bn(&lid);
     for y in [&ya, &yb] {
-        let got = y.narrow(1, 0, 4).unwrap();
-        let err: f32 = (got - &want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar()
-            .unwrap();
+        let err = max_abs_diff(&y.narrow(1, 0, 4).unwrap(), &want);
         assert!(
             err < 1e-4,
             "pass-through channels differ from ReLU(BN(lidar)) by {err}"
         );
     }
     // Channels 4 and 5 (past the LiDAR width) keep their random weights, so they see the camera.
-    let d: f32 = (ya.narrow(1, 4, 2).unwrap() - yb.narrow(1, 4, 2).unwrap())
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar()
-        .unwrap();
+    let d = max_abs_diff(&ya.narrow(1, 4, 2).unwrap(), &yb.narrow(1, 4, 2).unwrap());
     assert!(d > 1e-3, "the random channels do not depend on the camera");
     // The camera weights of the pass-through rows start at zero and get a non-zero gradient at once.
     let cam_var = vm.data().lock().unwrap()[FUSER_WEIGHT].clone();
