@@ -70,9 +70,9 @@ mod train;
 mod waymo;
 
 pub use config::{
-    EvalConfig, FinetuneConfig, FinetuneDataConfig, Preset, TINY_DETECTION_HEAD, Task, TrainConfig,
-    WAYMO_Z_RANGE_M, head_num_classes, modality_name, parse_modality, set_detection_head, set_num_classes,
-    set_task_heads, tiny_map_grid, tiny_model,
+    EvalConfig, FinetuneConfig, FinetuneDataConfig, Preset, TINY_DETECTION_HEAD, TINY_FUSER_INIT, Task,
+    TrainConfig, WAYMO_Z_RANGE_M, head_num_classes, modality_name, parse_modality, set_detection_head,
+    set_num_classes, set_task_heads, tiny_map_grid, tiny_model,
 };
 pub use data::{
     FinetuneData, ImageBatch, InputBatch, LabelSource, TrainBatch, augmented_points, batch_rng, build_batch,
