@@ -33,25 +33,16 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         .unwrap()
 }
 
+/// The mean over batch and plane of `x (b, c, h, w)`, shape `(1, c, 1, 1)`.
+fn channel_mean(x: &Tensor) -> Tensor {
+    let m = x.mean_keepdim(3).and_then(|m| m.mean_keepdim(2));
+    m.and_then(|m| m.mean_keepdim(0)).unwrap()
+}
+
 /// Train-mode BN with γ = 1, β = 0, eps 1e-3 (the fuser's initial BN), then ReLU, per channel of `x (b, c, h, w)`.
 fn relu_bn(x: &Tensor) -> Tensor {
-    let mean = x
-        .mean_keepdim(3)
-        .unwrap()
-        .mean_keepdim(2)
-        .unwrap()
-        .mean_keepdim(0)
-        .unwrap();
-    let xc = x.broadcast_sub(&mean).unwrap();
-    let var = xc
-        .sqr()
-        .unwrap()
-        .mean_keepdim(3)
-        .unwrap()
-        .mean_keepdim(2)
-        .unwrap()
-        .mean_keepdim(0)
-        .unwrap();
+    let xc = x.broadcast_sub(&channel_mean(x)).unwrap();
+    let var = channel_mean(&xc.sqr().unwrap());
     let y = xc.broadcast_div(&(var + 1e-3).unwrap().sqrt().unwrap()).unwrap();
     y.relu().unwrap()
 }
