@@ -53,6 +53,9 @@ pub struct Args {
     /// Keyframes (annotated samples at 2 Hz) per scene.
     #[arg(long)]
     pub keyframes_per_scene: Option<usize>,
+    /// Every N-th scene goes to the validation split (`synth_val`); 1 makes an evaluation-only world.
+    #[arg(long)]
+    pub val_every: Option<usize>,
     /// Camera rate.
     #[arg(long, value_enum)]
     pub camera_rate: Option<Rate>,
@@ -81,6 +84,9 @@ impl Args {
         }
         if let Some(k) = self.keyframes_per_scene {
             cfg.keyframes_per_scene = k;
+        }
+        if let Some(n) = self.val_every {
+            cfg.val_every = n;
         }
         if let Some(r) = self.camera_rate {
             cfg.cameras.rate = match r {
@@ -204,4 +210,30 @@ fn run_waymo(args: &Args, cfg: &SimConfig) -> anyhow::Result<()> {
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: Args,
+    }
+
+    fn config(flags: &[&str]) -> SimConfig {
+        let argv = ["synth", "--scenes", "3", "--out", "/tmp/w"];
+        Cli::parse_from(argv.iter().chain(flags)).args.config()
+    }
+
+    #[test]
+    fn val_every_sets_the_validation_split_and_zero_is_refused() {
+        assert_eq!(config(&[]).val_every, SimConfig::tiny().val_every);
+        let eval_only = config(&["--val-every", "1"]);
+        assert_eq!((eval_only.val_every, eval_only.scenes), (1, 3));
+        assert!(eval_only.validate().is_ok());
+        assert!(config(&["--val-every", "0"]).validate().is_err());
+    }
 }

@@ -198,6 +198,20 @@ fn transfusion() -> DetectionHeadKind {
 }
 
 impl TableConfig {
+    /// Whether `self` and `other` share their worlds, pre-training runs and cell recipe, so that one table
+    /// folder can hold both: they may differ only in which cells they list (rows, fractions, seeds, tasks).
+    /// Each cell's own `config.toml` is still checked before a finished cell is reused.
+    pub fn shares_runs_with(&self, other: &TableConfig) -> bool {
+        let cells_of = |c: &TableConfig| TableConfig {
+            fractions: Vec::new(),
+            seeds: Vec::new(),
+            rows: Vec::new(),
+            tasks: Vec::new(),
+            ..c.clone()
+        };
+        cells_of(self) == cells_of(other)
+    }
+
     /// The full table of `cargo xtask table`, sized to take about an hour on two cores (see the README):
     /// 21 + 5 scenes of 4 keyframes, 5 / 10 / 20 % labels (1 / 2 / 4 scenes), 3 seeds, 200 + 150
     /// pre-training steps per method (precise BN at the end of each stage), 40 fine-tune steps per cell at
@@ -416,11 +430,18 @@ pub fn run_table(cfg: &TableConfig, out: &Path, observer: &mut dyn TableObserver
     let cfg_path = out.join("table.toml");
     if cfg_path.exists() {
         let text = std::fs::read_to_string(&cfg_path).map_err(io_err("read", &cfg_path))?;
-        if &TableConfig::from_toml_str(&text, &cfg_path)? != cfg {
+        let stored = TableConfig::from_toml_str(&text, &cfg_path)?;
+        if !stored.shares_runs_with(cfg) {
             return Err(Error::Run {
                 path: out.to_path_buf(),
-                reason: "table.toml differs from this table's config; pick another --out".into(),
+                reason: "table.toml differs from this table's config in the world, the pre-training, the \
+                         fine-tune overrides or the head; pick another --out"
+                    .into(),
             });
+        }
+        if &stored != cfg {
+            // Same shared runs, another set of cells (more seeds, rows, fractions or tasks): the table grows.
+            calico_train::write_atomic(&cfg_path, cfg.to_toml()?.as_bytes())?;
         }
     } else {
         calico_train::write_atomic(&cfg_path, cfg.to_toml()?.as_bytes())?;

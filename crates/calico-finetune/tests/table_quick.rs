@@ -1,7 +1,7 @@
 //! `cargo xtask table --quick` as a library call: worlds, every pre-training method, 16 cells, the reports, and
-//! a second call that finds everything cached (ignored by default); a finished cell whose config is not the
-//! table's is refused. The whole table is ignored by default: it takes about a minute on two idle cores
-//! and several under load (run with `cargo test -p calico-finetune --test table_quick -- --ignored`).
+//! a second call that finds everything cached (ignored by default); a table grows by seeds in its folder; a
+//! finished cell whose config is not the table's, or another world, is refused. The whole table is ignored by
+//! default: it takes about a minute on two idle cores and several under load (run with `cargo test -p calico-finetune --test table_quick -- --ignored`).
 
 use calico_finetune::table::{TableConfig, TableObserver, run_table};
 use calico_finetune::{Observer, read_cells};
@@ -32,9 +32,9 @@ fn quick_table_runs_end_to_end_and_caches_cells() {
     let again = run_table(&cfg, dir.path(), &mut Quiet).unwrap();
     assert!(again.pretrain_s < 5.0 && again.finetune_s < 5.0, "{again:?}");
     assert_eq!(read_cells(&dir.path().join("table.json")).unwrap(), first);
-    // Another config in the same folder is refused.
+    // Another recipe in the same folder is refused.
     let mut other = cfg.clone();
-    other.seeds = vec![5];
+    other.finetune_overrides.push("train.optim.lr=1e-3".into());
     assert!(run_table(&other, dir.path(), &mut Quiet).is_err());
 }
 
@@ -59,6 +59,23 @@ fn a_finished_cell_with_another_config_is_refused_not_reused() {
     let again = run_table(&cfg, dir.path(), &mut Quiet).unwrap();
     assert_eq!(again.cells[0].nds, first.cells[0].nds);
     assert!(again.finetune_s < 1.0, "{again:?}");
+    // More seeds in the same folder: the table grows, the finished cell is reused, table.toml follows.
+    let grown = TableConfig {
+        seeds: vec![cfg.seeds[0], cfg.seeds[0] + 1],
+        ..cfg.clone()
+    };
+    let g = run_table(&grown, dir.path(), &mut Quiet).unwrap();
+    assert_eq!(g.cells.len(), 2);
+    assert_eq!(g.cells[0].nds, first.cells[0].nds);
+    assert_eq!(read_cells(&dir.path().join("table.json")).unwrap().len(), 2);
+    let stored = std::fs::read_to_string(dir.path().join("table.toml")).unwrap();
+    let stored = TableConfig::from_toml_str(&stored, &dir.path().join("table.toml")).unwrap();
+    assert_eq!(stored, grown);
+    // Another world is not the same table.
+    let mut moved = grown.clone();
+    moved.world.seed += 1;
+    let err = run_table(&moved, dir.path(), &mut Quiet).unwrap_err().to_string();
+    assert!(err.contains("table.toml"), "{err}");
     // The same folders spelt another way (as `cargo xtask finetune --config` records them) are the same run.
     let path = cell.join("config.toml");
     let text = std::fs::read_to_string(&path).unwrap();
