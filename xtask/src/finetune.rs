@@ -391,18 +391,15 @@ impl Observer for Bar {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use clap::Parser;
-
-    #[derive(Parser)]
-    struct Cli {
-        #[command(flatten)]
-        args: Args,
-    }
+    use crate::util::parse_args;
 
     fn resolve(extra: &[&str], file: &Path) -> FinetuneConfig {
         let mut argv = vec!["finetune", "--config", file.to_str().unwrap_or_default()];
         argv.extend_from_slice(extra);
-        Cli::parse_from(argv).args.config(Path::new("/root")).unwrap()
+        parse_args::<Args>(&argv)
+            .unwrap()
+            .config(Path::new("/root"))
+            .unwrap()
     }
 
     #[test]

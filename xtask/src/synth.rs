@@ -215,17 +215,12 @@ fn run_waymo(args: &Args, cfg: &SimConfig) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use clap::Parser;
-
-    #[derive(Parser)]
-    struct Cli {
-        #[command(flatten)]
-        args: Args,
-    }
+    use crate::util::parse_args;
 
     fn config(flags: &[&str]) -> SimConfig {
-        let argv = ["synth", "--scenes", "3", "--out", "/tmp/w"];
-        Cli::parse_from(argv.iter().chain(flags)).args.config()
+        let mut argv = vec!["synth", "--scenes", "3", "--out", "/tmp/w"];
+        argv.extend_from_slice(flags);
+        parse_args::<Args>(&argv).unwrap().config()
     }
 
     #[test]

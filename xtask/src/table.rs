@@ -183,18 +183,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::util::parse_args;
     use calico_finetune::Task;
-    use clap::Parser;
-
-    #[derive(Parser)]
-    struct Cli {
-        #[command(flatten)]
-        args: Args,
-    }
 
     fn config(flags: &[&str]) -> anyhow::Result<TableConfig> {
-        let cli = Cli::try_parse_from(std::iter::once("table").chain(flags.iter().copied()))?;
-        table_config(&cli.args)
+        let mut argv = vec!["table"];
+        argv.extend_from_slice(flags);
+        table_config(&parse_args::<Args>(&argv)?)
     }
 
     #[test]
