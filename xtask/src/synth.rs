@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use calico_sim::SimConfig;
-use calico_sim::config::CameraRate;
+use calico_sim::config::{CameraRate, CarPaint};
 
 use crate::info::DatasetKind;
 
@@ -26,6 +26,25 @@ pub enum Rate {
     Keyframes,
     /// 12 Hz: keyframe images plus 5 sweeps per keyframe interval.
     Hz12,
+}
+
+/// Car paint reflectivity on the command line ([`CarPaint`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Paint {
+    /// 0.18 whatever the colour (the presets).
+    Uniform,
+    /// From the colour: black 0.05, white 0.36.
+    ByColour,
+}
+
+impl Paint {
+    /// The simulator's paint law.
+    pub fn car_paint(self) -> CarPaint {
+        match self {
+            Paint::Uniform => CarPaint::Uniform,
+            Paint::ByColour => CarPaint::ByColour,
+        }
+    }
 }
 
 /// Arguments of `cargo xtask synth`.
@@ -59,6 +78,13 @@ pub struct Args {
     /// Camera rate.
     #[arg(long, value_enum)]
     pub camera_rate: Option<Rate>,
+    /// LiDAR detection limit: the range (m) at which a 10 % reflective target at normal incidence still
+    /// returns; darker, farther and more grazing hits give no point (default: none, every hit returns).
+    #[arg(long)]
+    pub lidar_range_10pct_m: Option<f32>,
+    /// LiDAR reflectivity of car paint (default uniform; by-colour: dark cars reflect less).
+    #[arg(long, value_enum)]
+    pub car_paint: Option<Paint>,
     /// Write no camera images (LiDAR only).
     #[arg(long)]
     pub no_cameras: bool,
@@ -93,6 +119,12 @@ impl Args {
                 Rate::Keyframes => CameraRate::KeyframesOnly,
                 Rate::Hz12 => CameraRate::Hz12,
             };
+        }
+        if self.lidar_range_10pct_m.is_some() {
+            cfg.lidar.detection_range_10pct_m = self.lidar_range_10pct_m;
+        }
+        if let Some(p) = self.car_paint {
+            cfg.traffic.car_paint = p.car_paint();
         }
         if self.no_cameras {
             cfg.cameras.enabled = false;
@@ -230,5 +262,18 @@ mod tests {
         assert_eq!((eval_only.val_every, eval_only.scenes), (1, 3));
         assert!(eval_only.validate().is_ok());
         assert!(config(&["--val-every", "0"]).validate().is_err());
+    }
+
+    #[test]
+    fn lidar_range_sets_the_detection_limit_and_bad_values_are_refused() {
+        assert_eq!(config(&[]).lidar.detection_range_10pct_m, None);
+        let weak = config(&["--lidar-range-10pct-m", "25"]);
+        assert_eq!(weak.lidar.detection_range_10pct_m, Some(25.0));
+        assert!(weak.validate().is_ok());
+        let e = config(&["--lidar-range-10pct-m", "0.5"])
+            .validate()
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("lidar.detection_range_10pct_m"), "{e}");
     }
 }

@@ -46,6 +46,14 @@ pub struct Args {
     /// Scenes of the generated evaluation world (default 5).
     #[arg(long)]
     val_scenes: Option<usize>,
+    /// LiDAR detection limit of both generated worlds: the range (m) at which a 10 % reflective target still
+    /// returns (default: none, every hit returns; see `cargo xtask synth --lidar-range-10pct-m`).
+    #[arg(long)]
+    lidar_range_10pct_m: Option<f32>,
+    /// LiDAR reflectivity of car paint in both generated worlds (default uniform; by-colour: dark cars reflect
+    /// less, see `cargo xtask synth --car-paint`).
+    #[arg(long, value_enum)]
+    car_paint: Option<crate::synth::Paint>,
     /// Extra overrides of every fine-tune (`--set-finetune train.max_steps=40`).
     #[arg(long = "set-finetune", value_name = "KEY=VALUE")]
     set_finetune: Vec<String>,
@@ -121,6 +129,12 @@ fn table_config(args: &Args) -> anyhow::Result<TableConfig> {
     }
     if let Some(n) = args.val_scenes {
         cfg.world.val_scenes = n;
+    }
+    if args.lidar_range_10pct_m.is_some() {
+        cfg.world.lidar_range_10pct_m = args.lidar_range_10pct_m;
+    }
+    if let Some(p) = args.car_paint {
+        cfg.world.car_paint = p.car_paint();
     }
     cfg.finetune_overrides.extend(args.set_finetune.iter().cloned());
     cfg.pretrain_overrides.extend(args.set_pretrain.iter().cloned());
@@ -231,5 +245,12 @@ mod tests {
             TableConfig::tiny().world.keyframes_per_scene
         );
         assert!(config(&["--train-scenes", "1"]).is_err(), "validated");
+        let weak = config(&["--lidar-range-10pct-m", "25"]).unwrap();
+        assert_eq!(weak.world.lidar_range_10pct_m, Some(25.0));
+        assert!(!weak.shares_runs_with(&TableConfig::tiny()), "another world");
+        assert!(config(&["--lidar-range-10pct-m", "-3"]).is_err(), "validated");
+        let dark = config(&["--car-paint", "by-colour"]).unwrap();
+        assert_eq!(dark.world.car_paint, calico_sim::config::CarPaint::ByColour);
+        assert!(!dark.shares_runs_with(&TableConfig::tiny()), "another world");
     }
 }

@@ -19,6 +19,7 @@ use std::time::Instant;
 use calico_models::config::{DetectionHeadKind, Modality};
 use calico_models::lidar::OutGrid;
 use calico_pretrain::{Method, PretrainConfig, Stage};
+use calico_sim::config::CarPaint;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{FinetuneConfig, Preset, Task};
@@ -143,6 +144,13 @@ pub struct TableWorld {
     pub keyframes_per_scene: usize,
     /// Seed of the training world; the evaluation world uses `seed + 1` (another town).
     pub seed: u64,
+    /// The LiDAR's detection limit in both worlds
+    /// ([`calico_sim::config::LidarConfig::detection_range_10pct_m`]; absent: none, every hit returns).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lidar_range_10pct_m: Option<f32>,
+    /// Car paint reflectivity in both worlds ([`calico_sim::config::CarPaint`]; absent: uniform).
+    #[serde(default, skip_serializing_if = "CarPaint::is_uniform")]
+    pub car_paint: CarPaint,
 }
 
 /// The encoder geometry of the table (pre-training and fine-tuning alike): the tiny encoders on a 64 x 64 grid
@@ -223,6 +231,8 @@ impl TableConfig {
                 val_scenes: 5,
                 keyframes_per_scene: 4,
                 seed: 0,
+                lidar_range_10pct_m: None,
+                car_paint: CarPaint::Uniform,
             },
             pretrain_seed: 0,
             pretrain_overrides: [
@@ -266,6 +276,8 @@ impl TableConfig {
                 val_scenes: 1,
                 keyframes_per_scene: 2,
                 seed: 0,
+                lidar_range_10pct_m: None,
+                car_paint: CarPaint::Uniform,
             },
             pretrain_overrides: [
                 TABLE_GEOMETRY.as_slice(),
@@ -307,6 +319,13 @@ impl TableConfig {
         if w.train_scenes < 2 || w.val_scenes == 0 || w.keyframes_per_scene == 0 {
             return Err(Error::InvalidArgument(
                 "table world: at least 2 train scenes, 1 val scene and 1 keyframe per scene".into(),
+            ));
+        }
+        if let Some(r) = w.lidar_range_10pct_m
+            && !(r > 1.0 && r <= 1000.0)
+        {
+            return Err(Error::InvalidArgument(
+                "table world: lidar_range_10pct_m must be in (1, 1000] m".into(),
             ));
         }
         if self.fractions.iter().any(|f| !(*f > 0.0 && *f <= 1.0)) || self.fractions.is_empty() {
@@ -497,6 +516,8 @@ fn ensure_worlds(cfg: &TableConfig, out: &Path, observer: &mut dyn TableObserver
         sim.keyframes_per_scene = w.keyframes_per_scene;
         sim.val_every = val_every;
         sim.seed = seed;
+        sim.lidar.detection_range_10pct_m = w.lidar_range_10pct_m;
+        sim.traffic.car_paint = w.car_paint;
         let t = Instant::now();
         let tmp = out.join(format!(".{name}.tmp-{}", std::process::id()));
         if tmp.exists() {

@@ -154,6 +154,28 @@ pub struct TrafficConfig {
     pub parked_motorcycles: usize,
     /// Loose traffic cones and barriers on sidewalks and car parks.
     pub loose_cones_barriers: usize,
+    /// LiDAR reflectivity of car paint (absent: [`CarPaint::Uniform`]).
+    #[serde(default, skip_serializing_if = "CarPaint::is_uniform")]
+    pub car_paint: CarPaint,
+}
+
+/// LiDAR reflectivity of car paint.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CarPaint {
+    /// 0.18 whatever the colour (the presets: the world of every figure measured before the detection limit).
+    #[default]
+    Uniform,
+    /// `0.02 + 0.4 · mean albedo`: black paint 0.05, white 0.36, the palette's mean 0.18. With a detection
+    /// limit ([`LidarConfig::detection_range_10pct_m`]) dark cars then thin out first, as on real sensors.
+    ByColour,
+}
+
+impl CarPaint {
+    /// Whether this is the default, [`CarPaint::Uniform`].
+    pub fn is_uniform(&self) -> bool {
+        *self == CarPaint::Uniform
+    }
 }
 
 /// HDL-32E-like spinning LiDAR (nuScenes `LIDAR_TOP`).
@@ -174,6 +196,15 @@ pub struct LidarConfig {
     pub sweeps_per_keyframe: usize,
     /// Sweeps recorded before the first keyframe of a scene (so multisweep has history at the first sample).
     pub lead_in_sweeps: usize,
+    /// Detection limit: the range (m) at which a Lambertian target of 10 % reflectivity seen at normal
+    /// incidence still returns reliably. A hit of reflectivity `ρ` at incidence cosine `c` and range `t`
+    /// returns with probability `min(1, snr)`, `snr = R10² ρ (0.3 + 0.7 c) / (0.1 t²)` (the received power
+    /// falls as 1/t², with the intensity's angular law), so dark, distant and grazing surfaces (black paint,
+    /// tyres, far asphalt) thin out first, as on real sensors. `None` (the HDL-32E preset): every hit within
+    /// `max_range_m` returns.
+    /// Applies to the nuScenes `LIDAR_TOP`; the Waymo writer's lasers ignore it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub detection_range_10pct_m: Option<f32>,
 }
 
 /// When the cameras write images.
@@ -241,6 +272,7 @@ impl SimConfig {
                 bicycle_racks: 1,
                 parked_motorcycles: 1,
                 loose_cones_barriers: 3,
+                car_paint: CarPaint::Uniform,
             },
             lidar: LidarConfig::hdl32e(),
             cameras: CameraConfig {
@@ -283,6 +315,7 @@ impl SimConfig {
             bicycle_racks: 3,
             parked_motorcycles: 4,
             loose_cones_barriers: 8,
+            car_paint: CarPaint::Uniform,
         };
         cfg.cameras = CameraConfig {
             enabled: true,
@@ -392,6 +425,7 @@ impl LidarConfig {
             range_noise_m: 0.01,
             sweeps_per_keyframe: 10,
             lead_in_sweeps: 9,
+            detection_range_10pct_m: None,
         }
     }
 
@@ -425,6 +459,11 @@ impl LidarConfig {
         }
         if self.lead_in_sweeps > 50 {
             return bad("lead_in_sweeps", "must be at most 50");
+        }
+        if let Some(r) = self.detection_range_10pct_m
+            && !(r > 1.0 && r <= 1000.0)
+        {
+            return bad("detection_range_10pct_m", "must be in (1, 1000]");
         }
         Ok(())
     }

@@ -12,9 +12,12 @@
 //!   map expansion v1.3 layers and a semantic-prior PNG.
 //! - [`traffic`] spawns the ego route and the road users of a scene: all 10 detection classes (and bicycle
 //!   racks) with class-typical sizes, shapes ([`objects`]) and looks ([`material`]), moving along paths or
-//!   parked, never overlapping each other or the ego.
-//! - [`lidar::LidarModel`] casts 32 x 1084 rays a sweep (20 Hz, 2 Hz keyframes) and [`camera::CameraModel`]
-//!   renders the six nuScenes cameras, both with parry3d against a per-instant [`raycast::Scene`].
+//!   parked, never overlapping each other or the ego; car paint reflects uniformly or by its colour
+//!   ([`config::CarPaint`]).
+//! - [`lidar::LidarModel`] casts 32 x 1084 rays a sweep (20 Hz, 2 Hz keyframes), optionally with a detection
+//!   limit that thins out dark, distant and grazing returns ([`config::LidarConfig::detection_range_10pct_m`]),
+//!   and [`camera::CameraModel`] renders the six nuScenes cameras, both with parry3d against a per-instant
+//!   [`raycast::Scene`].
 //! - [`generate`] writes the dataset and returns a [`Summary`] with the ground truth of every keyframe.
 //! - [`generate_waymo`] writes the same worlds as a Waymo Open Dataset v1 folder instead ([`waymo`]: one
 //!   TFRecord of `Frame` protos per segment, five lasers as range images cast through the official pixel

@@ -4,13 +4,15 @@
 //! ring `r` at firing `k` has elevation `e_r` (ring 0 is the lowest beam) and azimuth `2 pi k / N` measured
 //! from the sensor's +x axis towards +y. A sweep is cast from the sensor pose at the sweep timestamp (no
 //! motion within a sweep). Intensity is `255 * reflectivity * (0.3 + 0.7 |cos incidence|)`, rounded; rays
-//! that hit nothing within the range give no point. Column 5 is the ring index.
+//! that hit nothing within the range give no point, and with a detection limit
+//! ([`LidarConfig::detection_range_10pct_m`]) neither do hits too dark for their range. Column 5 is the ring
+//! index.
 
 use parry3d::math::Vec3;
 use rayon::prelude::*;
 
 use crate::config::LidarConfig;
-use crate::raycast::{Hit, Scene};
+use crate::raycast::Scene;
 use crate::rng::{mix64, unit_from_hash};
 
 /// One LiDAR return: x, y, z (sensor frame, m), intensity (0..255), ring index.
@@ -25,6 +27,8 @@ pub struct LidarModel {
     beams: usize,
     max_range_m: f32,
     noise_m: f32,
+    /// [`LidarConfig::detection_range_10pct_m`].
+    range_10pct_m: Option<f32>,
 }
 
 /// Returns of one sweep with the owner of each point (`None` for ground and scenery).
@@ -56,6 +60,7 @@ impl LidarModel {
             beams,
             max_range_m: cfg.max_range_m,
             noise_m: cfg.range_noise_m,
+            range_10pct_m: cfg.detection_range_10pct_m,
         }
     }
 
@@ -73,6 +78,7 @@ impl LidarModel {
             beams: beams_per_firing.max(1),
             max_range_m,
             noise_m: range_noise_m,
+            range_10pct_m: None,
         }
     }
 
@@ -97,13 +103,17 @@ impl LidarModel {
                 let mut out = Vec::with_capacity(self.beams);
                 for (ring, &d) in rings.iter().enumerate() {
                     let dg = rotation * d;
-                    if let Some(hit) = scene.cast(origin, dg, self.max_range_m) {
-                        let id = (k * self.beams + ring) as u64;
-                        out.push((
-                            self.point(scene, &hit, d, dg, origin, ring, noise_key ^ mix64(id)),
-                            scene.owner(&hit),
-                        ));
+                    let Some(hit) = scene.cast(origin, dg, self.max_range_m) else {
+                        continue;
+                    };
+                    let (material, _) = scene.shade_info(&hit, origin + dg * hit.t);
+                    let cos = hit.normal.dot(dg).abs();
+                    let echo = material.reflectivity * (0.3 + 0.7 * cos);
+                    let h = noise_key ^ mix64((k * self.beams + ring) as u64);
+                    if !self.detects(hit.t, echo, h) {
+                        continue;
                     }
+                    out.push((self.point(hit.t, echo, d, ring, h), scene.owner(&hit)));
                 }
                 out
             })
@@ -120,25 +130,21 @@ impl LidarModel {
         sweep
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn point(
-        &self,
-        scene: &Scene<'_>,
-        hit: &Hit,
-        d: Vec3,
-        dg: Vec3,
-        origin: Vec3,
-        ring: usize,
-        h: u64,
-    ) -> LidarPoint {
+    /// Whether a hit at range `t_m` with echo strength `echo` (reflectivity times the angular law) returns: with
+    /// probability `min(1, snr)`, `snr = R10² · echo / (0.1 · t²)` the received power over the power of a 10 %
+    /// target at `R10` (drawn from the ray's hash `h`, so sweeps stay deterministic).
+    fn detects(&self, t_m: f32, echo: f32, h: u64) -> bool {
+        self.range_10pct_m.is_none_or(|r10| {
+            let snr = r10 * r10 * echo / (0.1 * t_m * t_m).max(1e-6);
+            snr >= 1.0 || unit_from_hash(mix64(h ^ 0xD7EC)) < snr
+        })
+    }
+
+    fn point(&self, t_m: f32, echo: f32, d: Vec3, ring: usize, h: u64) -> LidarPoint {
         let noise = (2.0 * unit_from_hash(mix64(h)) - 1.0) * self.noise_m;
-        let t = (hit.t + noise).max(0.0);
-        let (material, _) = scene.shade_info(hit, origin + dg * hit.t);
-        let cos = hit.normal.dot(dg).abs();
+        let t = (t_m + noise).max(0.0);
         let jitter = 0.9 + 0.2 * unit_from_hash(mix64(h ^ 0x1234));
-        let intensity = (255.0 * material.reflectivity * (0.3 + 0.7 * cos) * jitter)
-            .round()
-            .clamp(0.0, 255.0);
+        let intensity = (255.0 * echo * jitter).round().clamp(0.0, 255.0);
         let p = d * t;
         [p.x, p.y, p.z, intensity, ring as f32]
     }
@@ -204,6 +210,75 @@ mod tests {
         }
         let bytes = encode_pcd_bin(&sweep.points);
         assert_eq!(bytes.len(), sweep.points.len() * 20);
+    }
+
+    #[test]
+    fn detection_limit_drops_dark_far_returns_and_keeps_the_rest() {
+        let g = grid();
+        let empty = Layer::empty();
+        let scene = Scene {
+            grid: &g,
+            layers: [&empty, &empty, &empty],
+        };
+        let o = Vec3::new(-500.0, -500.0, 1.84);
+        let all = LidarModel::new(&LidarConfig::hdl32e()).scan(&scene, glamx::Rot3::IDENTITY, o, 1);
+        let mut cfg = LidarConfig::hdl32e();
+        cfg.detection_range_10pct_m = Some(60.0);
+        let kept = LidarModel::new(&cfg).scan(&scene, glamx::Rot3::IDENTITY, o, 1);
+        assert!(
+            !kept.points.is_empty() && kept.points.len() < all.points.len(),
+            "{} of {}",
+            kept.points.len(),
+            all.points.len()
+        );
+        // Flat ground: every ray of a ring has the same range and incidence, so each ring keeps a binomial
+        // share min(1, snr) of its returns, snr from the ring's range and mean echo (jitter averages to 1).
+        let mut thinned = 0;
+        for ring in 0..32 {
+            let on_ring = |s: &Sweep| -> Vec<[f32; 5]> {
+                s.points
+                    .iter()
+                    .filter(|p| p[4] as usize == ring)
+                    .copied()
+                    .collect()
+            };
+            let (ring_all, ring_kept) = (on_ring(&all), on_ring(&kept));
+            if ring_all.len() < 200 {
+                continue;
+            }
+            let n = ring_all.len() as f32;
+            let t_m = ring_all
+                .iter()
+                .map(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt())
+                .sum::<f32>()
+                / n;
+            let echo = ring_all.iter().map(|p| p[3] / 255.0).sum::<f32>() / n;
+            let p = (60.0 * 60.0 * echo / (0.1 * t_m * t_m)).min(1.0);
+            let share = ring_kept.len() as f32 / n;
+            let tol = 5.0 * (p * (1.0 - p) / n).sqrt() + 0.05;
+            assert!(
+                (share - p).abs() <= tol,
+                "ring {ring} at {t_m} m: kept {share}, expected {p}"
+            );
+            if p > 0.05 && p < 0.95 {
+                thinned += 1;
+            }
+            if ring == 0 {
+                assert_eq!(
+                    ring_kept.len(),
+                    ring_all.len(),
+                    "the nearest ring is bright enough to return every ray"
+                );
+            }
+        }
+        assert!(
+            thinned >= 2,
+            "the limit must thin some rings partially, not cut them off"
+        );
+        // Kept points are bit-identical to the same rays without the limit.
+        for p in &kept.points {
+            assert!(all.points.contains(p));
+        }
     }
 
     #[test]

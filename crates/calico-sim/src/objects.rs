@@ -11,6 +11,7 @@ use parry3d::shape::SharedShape;
 use rand::Rng;
 use rand::seq::IndexedRandom;
 
+use crate::config::CarPaint;
 use crate::material::{Material, Pattern};
 
 /// Height of the shape's lowest point above the ground (m).
@@ -145,6 +146,15 @@ impl Model {
     }
 }
 
+/// Near-infrared reflectivity of car paint of colour `albedo` ([`CarPaint`]): with `ByColour` black paint
+/// returns little (0.05), white a lot (0.36); the palette's mean stays near the uniform 0.18.
+fn paint_reflectivity(paint: CarPaint, albedo: [f32; 3]) -> f32 {
+    match paint {
+        CarPaint::Uniform => 0.18,
+        CarPaint::ByColour => 0.02 + 0.4 * (albedo[0] + albedo[1] + albedo[2]) / 3.0,
+    }
+}
+
 const CAR_PAINT: [[f32; 3]; 8] = [
     [0.85, 0.85, 0.85],
     [0.08, 0.08, 0.09],
@@ -217,10 +227,10 @@ fn pick(rng: &mut impl Rng, colors: &[[f32; 3]]) -> [f32; 3] {
     *colors.choose(rng).unwrap_or(&[0.5, 0.5, 0.5])
 }
 
-/// Builds a random model of `kind`.
-pub fn build(kind: ObjectKind, rng: &mut impl Rng) -> Model {
+/// Builds a random model of `kind`, cars painted with the reflectivity law `paint`.
+pub fn build(kind: ObjectKind, paint: CarPaint, rng: &mut impl Rng) -> Model {
     match kind {
-        ObjectKind::Car => car(rng),
+        ObjectKind::Car => car(paint, rng),
         ObjectKind::Truck => truck(rng),
         ObjectKind::BusRigid => bus(rng, false),
         ObjectKind::BusBendy => bus(rng, true),
@@ -235,13 +245,14 @@ pub fn build(kind: ObjectKind, rng: &mut impl Rng) -> Model {
     }
 }
 
-fn car(rng: &mut impl Rng) -> Model {
+fn car(paint: CarPaint, rng: &mut impl Rng) -> Model {
     let (w, l, h) = (
         jitter(rng, 1.9, 0.06),
         jitter(rng, 4.55, 0.1),
         jitter(rng, 1.6, 0.12),
     );
-    let paint = Material::plain(pick(rng, &CAR_PAINT), 0.18);
+    let albedo = pick(rng, &CAR_PAINT);
+    let paint = Material::plain(albedo, paint_reflectivity(paint, albedo));
     let r = 0.32;
     let mut parts = vec![
         cuboid(
@@ -655,6 +666,22 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
 
+    #[test]
+    fn dark_paint_reflects_less_and_the_palette_mean_stays_near_uniform_paint() {
+        let black = paint_reflectivity(CarPaint::ByColour, [0.08, 0.08, 0.09]);
+        let white = paint_reflectivity(CarPaint::ByColour, [0.85, 0.85, 0.85]);
+        assert!(black < 0.06 && white > 0.3, "{black} {white}");
+        let mean = CAR_PAINT
+            .iter()
+            .map(|&a| paint_reflectivity(CarPaint::ByColour, a))
+            .sum::<f32>()
+            / CAR_PAINT.len() as f32;
+        assert!((mean - 0.18).abs() < 0.02, "{mean}");
+        for a in CAR_PAINT {
+            assert_eq!(paint_reflectivity(CarPaint::Uniform, a), 0.18);
+        }
+    }
+
     const ALL: [ObjectKind; 17] = [
         ObjectKind::Car,
         ObjectKind::Truck,
@@ -680,7 +707,7 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         for _ in 0..20 {
             for kind in ALL {
-                let m = build(kind, &mut rng);
+                let m = build(kind, CarPaint::Uniform, &mut rng);
                 let [w, l, h] = m.shape_wlh_m;
                 for p in &m.parts {
                     let aabb = p.shape.compute_aabb(&p.pose);
@@ -700,10 +727,15 @@ mod tests {
     #[test]
     fn sizes_are_class_typical() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
-        let car = build(ObjectKind::Car, &mut rng).box_wlh_m();
-        let bus = build(ObjectKind::BusRigid, &mut rng).box_wlh_m();
-        let ped = build(ObjectKind::Pedestrian(PedestrianKind::Adult), &mut rng).box_wlh_m();
-        let barrier = build(ObjectKind::Barrier, &mut rng).box_wlh_m();
+        let car = build(ObjectKind::Car, CarPaint::Uniform, &mut rng).box_wlh_m();
+        let bus = build(ObjectKind::BusRigid, CarPaint::Uniform, &mut rng).box_wlh_m();
+        let ped = build(
+            ObjectKind::Pedestrian(PedestrianKind::Adult),
+            CarPaint::Uniform,
+            &mut rng,
+        )
+        .box_wlh_m();
+        let barrier = build(ObjectKind::Barrier, CarPaint::Uniform, &mut rng).box_wlh_m();
         assert!((4.0..5.2).contains(&car[1]) && (1.7..2.1).contains(&car[0]));
         assert!(bus[1] > 10.0 && ped[2] > 1.5 && ped[0] < 0.9);
         assert!(barrier[0] > barrier[1], "a barrier's long side is its width");

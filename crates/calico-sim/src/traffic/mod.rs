@@ -213,7 +213,7 @@ mod tests {
         };
         let mk = |kind, motion: &Motion, behaviour, rng: &mut rand_chacha::ChaCha8Rng| Actor {
             kind,
-            model: build(kind, rng),
+            model: build(kind, crate::config::CarPaint::Uniform, rng),
             motion: motion.clone(),
             behaviour,
         };

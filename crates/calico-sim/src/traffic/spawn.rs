@@ -234,7 +234,7 @@ impl Spawner<'_> {
     fn fixed(&mut self, kind: ObjectKind, xy: [f32; 2], yaw_rad: f32, behaviour: Behaviour) -> Actor {
         Actor {
             kind,
-            model: build(kind, self.rng),
+            model: build(kind, self.cfg.car_paint, self.rng),
             motion: Motion::Fixed { xy, yaw_rad },
             behaviour,
         }
@@ -301,7 +301,7 @@ impl Spawner<'_> {
         let s0 = STRAIGHT_HALF_M - speed * t_r;
         let lead = Actor {
             kind,
-            model: build(kind, self.rng),
+            model: build(kind, self.cfg.car_paint, self.rng),
             motion: Motion::Along {
                 path: path.clone(),
                 s0_m: s0,
@@ -311,7 +311,7 @@ impl Spawner<'_> {
         };
         let mut group = vec![lead];
         if kind == ObjectKind::Truck && self.rng.random::<f32>() < 0.5 {
-            let trailer = build(ObjectKind::Trailer, self.rng);
+            let trailer = build(ObjectKind::Trailer, self.cfg.car_paint, self.rng);
             let gap = 0.5 * group[0].model.box_wlh_m()[1] + 0.9 + 0.5 * trailer.box_wlh_m()[1];
             group.push(Actor {
                 kind: ObjectKind::Trailer,
@@ -367,7 +367,7 @@ impl Spawner<'_> {
         let kind = self.pedestrian_kind();
         let actor = Actor {
             kind,
-            model: build(kind, self.rng),
+            model: build(kind, self.cfg.car_paint, self.rng),
             motion: Motion::Along {
                 path: Arc::new(path),
                 s0_m: STRAIGHT_HALF_M - speed * t_r,
@@ -444,7 +444,7 @@ impl Spawner<'_> {
         } else {
             ObjectKind::Car
         };
-        let model = build(kind, self.rng);
+        let model = build(kind, self.cfg.car_paint, self.rng);
         let stop_far = g.markings_start_m() + STOP_LINE_GAP_M + STOP_LINE_DEPTH_M;
         let along = node_along + s * (stop_far + 0.8 + 0.5 * model.box_wlh_m()[1]);
         let lane = self.rng.random_range(0..g.lanes);
