@@ -31,7 +31,8 @@ pub struct Args {
     /// Tasks, comma-separated (`det,seg`; default both), e.g. `--tasks det` with a longer detection budget.
     #[arg(long, value_delimiter = ',')]
     tasks: Option<Vec<calico_finetune::Task>>,
-    /// Rows, comma-separated folder names (`rand-l,prc,rand-lc,calico`; default all eight, in table order).
+    /// Rows, comma-separated folder names (`rand-l,prc,rand-lc,calico`; default the paper's eight, in table
+    /// order; the ablation rows `prc-randc`, `rand-c`, `rad-c` run only when named).
     #[arg(long, value_delimiter = ',', value_parser = parse_row)]
     rows: Option<Vec<Row>>,
     /// Detection head of the detection cells: centerpoint (default) or transfusion.

@@ -260,6 +260,25 @@ pub fn tiny_model(task: Task, modality: Modality) -> Result<BevFusionConfig> {
     Ok(cfg)
 }
 
+/// Keeps the encoders (pillar size, BEV grid, ...) and the map grid of `old` in the rebuilt `model` wherever
+/// both have the part and an encoder's output channels agree, so that switching the modality of a run's config
+/// (a table cell's, say) keeps the geometry its pre-trained weights were learnt on.
+fn keep_geometry(model: &mut BevFusionConfig, old: &BevFusionConfig) {
+    if let (Some(new), Some(old)) = (model.lidar.as_mut(), old.lidar.as_ref())
+        && new.out_channels() == old.out_channels()
+    {
+        *new = old.clone();
+    }
+    if let (Some(new), Some(old)) = (model.camera.as_mut(), old.camera.as_ref())
+        && new.vtransform.out_channels == old.vtransform.out_channels
+    {
+        *new = old.clone();
+    }
+    if let (Some(new), Some(old)) = (model.heads.map.as_mut(), old.heads.map.as_ref()) {
+        new.output_grid = old.output_grid;
+    }
+}
+
 /// Replaces the detection head (if the model has one) by the `preset`'s head of `kind`, on the same BEV channels
 /// and classes (tiny CenterPoint: one task group over all classes; nuscenes: BEVFusion's six groups, or one
 /// group per class for another class count).
@@ -353,7 +372,7 @@ impl FinetuneConfig {
             Preset::Tiny => Self::tiny(),
             Preset::Nuscenes => Self::nuscenes(),
         };
-        cfg.set_task_modality(preset, task, modality)?;
+        cfg.rebuild_model(preset, task, modality, false)?;
         Ok(cfg)
     }
 
@@ -473,9 +492,16 @@ impl FinetuneConfig {
     }
 
     /// Rebuilds the model for `task` and `modality` at the preset's sizes (and the preset's fusion schedule),
-    /// keeping the kind of detection head the config had.
+    /// keeping the kind of detection head the config had, and its encoders and map grid where the new model has
+    /// them with the same channels (so a table cell's config switched to `--modality camera` keeps the table's
+    /// BEV geometry, which its pre-trained weights need).
     pub fn set_task_modality(&mut self, preset: Preset, task: Task, modality: Modality) -> Result<()> {
+        self.rebuild_model(preset, task, modality, true)
+    }
+
+    fn rebuild_model(&mut self, preset: Preset, task: Task, modality: Modality, keep: bool) -> Result<()> {
         let head = self.model.heads.object.as_ref().map(DetectionHead::kind);
+        let old = self.model.clone();
         self.task = task;
         self.model = match preset {
             Preset::Tiny => tiny_model(task, modality)?,
@@ -501,7 +527,11 @@ impl FinetuneConfig {
         if let Some(kind) = head {
             set_detection_head(&mut self.model, preset, kind);
         }
+        if keep {
+            keep_geometry(&mut self.model, &old);
+        }
         self.apply_dataset_to_model();
+        self.model.validate()?;
         Ok(())
     }
 

@@ -136,3 +136,37 @@ fn tiny_fusion_starts_with_the_pass_through_fuser_and_old_configs_stay_random() 
     let n = FinetuneConfig::preset(Preset::Nuscenes, Task::Detection, Modality::Fusion).unwrap();
     assert_eq!(n.model.fuser.map(|f| f.init), Some(FuserInit::Random));
 }
+
+#[test]
+fn switching_a_table_cell_to_camera_only_keeps_its_bev_geometry() {
+    use crate::table::{Row, TableConfig};
+    let table = TableConfig::tiny();
+    let out = Path::new("runs/t");
+    for task in [Task::Detection, Task::Segmentation] {
+        let cell = table.finetune_config(out, Row::Calico, task, 0.05, 0).unwrap();
+        let mut cam = cell.clone();
+        cam.set_task_modality(Preset::Tiny, task, Modality::Camera)
+            .unwrap();
+        assert_eq!(cam.modality(), Modality::Camera);
+        assert!(cam.model.lidar.is_none() && cam.model.fuser.is_none());
+        assert_eq!(cam.model.camera, cell.model.camera);
+        assert_eq!(
+            cam.model.heads.map.as_ref().map(|m| &m.output_grid),
+            cell.model.heads.map.as_ref().map(|m| &m.output_grid)
+        );
+        // The table's own camera row is the same model.
+        let row = table.finetune_config(out, Row::RadCamera, task, 0.05, 0).unwrap();
+        assert_eq!(cam.model, row.model);
+        // Back to fusion: the camera stays, the LiDAR encoder (absent in the camera config) is the preset's.
+        let mut back = cam.clone();
+        back.set_task_modality(Preset::Tiny, task, Modality::Fusion)
+            .unwrap();
+        assert_eq!(back.model.camera, cell.model.camera);
+        let preset = FinetuneConfig::preset(Preset::Tiny, task, Modality::Fusion).unwrap();
+        assert_eq!(back.model.lidar, preset.model.lidar);
+        assert_ne!(back.model.lidar, cell.model.lidar);
+    }
+    // A preset is never changed by the config it starts from.
+    let p = FinetuneConfig::preset(Preset::Tiny, Task::Detection, Modality::Camera).unwrap();
+    assert_eq!(p.model, tiny_model(Task::Detection, Modality::Camera).unwrap());
+}

@@ -55,6 +55,15 @@ pub enum Row {
     /// CALICO (PRC + RAD), fused.
     #[serde(rename = "calico")]
     Calico,
+    /// PRC LiDAR + a random camera branch, fused: CALICO without RAD, which isolates what RAD adds.
+    #[serde(rename = "prc-randc")]
+    PrcRandCamera,
+    /// Random init, camera only.
+    #[serde(rename = "rand-c")]
+    RandCamera,
+    /// RAD (CALICO's stage 2) camera encoder, camera only: RAD's effect without a LiDAR branch to mask it.
+    #[serde(rename = "rad-c")]
+    RadCamera,
 }
 
 impl Row {
@@ -70,6 +79,9 @@ impl Row {
         Row::Calico,
     ];
 
+    /// Rows outside the paper's table, for ablations: never run unless `--rows` names them.
+    pub const EXTRA: [Row; 3] = [Row::PrcRandCamera, Row::RandCamera, Row::RadCamera];
+
     /// Folder-name form.
     pub fn name(self) -> &'static str {
         match self {
@@ -81,13 +93,17 @@ impl Row {
             Row::PrcBevDistill => "prc-bevdistill",
             Row::SimIpu => "simipu",
             Row::Calico => "calico",
+            Row::PrcRandCamera => "prc-randc",
+            Row::RandCamera => "rand-c",
+            Row::RadCamera => "rad-c",
         }
     }
 
-    /// The row of a folder-name form (`rand-l`, `prc`, `calico`, ...).
+    /// The row of a folder-name form (`rand-l`, `prc`, `calico`, ..., or an [`Row::EXTRA`] row).
     pub fn from_name(name: &str) -> Result<Row> {
-        Row::ALL.into_iter().find(|r| r.name() == name).ok_or_else(|| {
-            let names: Vec<&str> = Row::ALL.iter().map(|r| r.name()).collect();
+        let every = || Row::ALL.into_iter().chain(Row::EXTRA);
+        every().find(|r| r.name() == name).ok_or_else(|| {
+            let names: Vec<&str> = every().map(|r| r.name()).collect();
             Error::InvalidArgument(format!(
                 "unknown table row {name:?} (expected one of {})",
                 names.join(", ")
@@ -106,6 +122,9 @@ impl Row {
             Row::PrcBevDistill => "PRC + BEVDistill (L+C)",
             Row::SimIpu => "SimIPU (L+C)",
             Row::Calico => "CALICO (L+C)",
+            Row::PrcRandCamera => "PRC + Rand. Init. (L+C)",
+            Row::RandCamera => "Rand. Init. (C)",
+            Row::RadCamera => "RAD (C)",
         }
     }
 
@@ -113,18 +132,21 @@ impl Row {
     pub fn modality(self) -> Modality {
         match self {
             Row::RandLidar | Row::PointContrast | Row::PlrcGrid | Row::Prc => Modality::Lidar,
+            Row::RandCamera | Row::RadCamera => Modality::Camera,
             _ => Modality::Fusion,
         }
     }
 
     /// The pre-training run whose encoders initialise the row (`None`: random). PRC (L) uses the LiDAR stage
-    /// of the CALICO run (its stage 1 is PRC).
+    /// of the CALICO run (its stage 1 is PRC), RAD (C) its camera stage; PRC + Rand. Init. (L+C) a PRC-only
+    /// run (a copy of that stage), so the camera branch starts random.
     pub fn method(self) -> Option<Method> {
         match self {
-            Row::RandLidar | Row::RandFusion => None,
+            Row::RandLidar | Row::RandFusion | Row::RandCamera => None,
             Row::PointContrast => Some(Method::PointContrast),
             Row::PlrcGrid => Some(Method::PlrcGrid),
-            Row::Prc | Row::Calico => Some(Method::Calico),
+            Row::Prc | Row::Calico | Row::RadCamera => Some(Method::Calico),
+            Row::PrcRandCamera => Some(Method::Prc),
             Row::PrcBevDistill => Some(Method::PrcBevDistill),
             Row::SimIpu => Some(Method::SimIpu),
         }
@@ -535,9 +557,9 @@ fn ensure_worlds(cfg: &TableConfig, out: &Path, observer: &mut dyn TableObserver
     Ok(())
 }
 
-/// Runs (or resumes, or finds finished) the pre-training of `method`. PRC + BEVDistill starts from a copy of
-/// the CALICO run's PRC stage: that stage depends only on the seed, the data and the PRC settings, which both
-/// runs share, so the copy is exactly what the run would compute.
+/// Runs (or resumes, or finds finished) the pre-training of `method`. PRC and PRC + BEVDistill start from a
+/// copy of the CALICO run's PRC stage: that stage depends only on the seed, the data and the PRC settings,
+/// which the runs share, so the copy is exactly what the run would compute.
 fn pretrain(cfg: &TableConfig, method: Method, out: &Path) -> Result<()> {
     let pcfg = cfg.pretrain_config(method, out)?;
     let dir = out.join("pretrain").join(method.name());
@@ -548,7 +570,7 @@ fn pretrain(cfg: &TableConfig, method: Method, out: &Path) -> Result<()> {
     if finished {
         return Ok(());
     }
-    if method == Method::PrcBevDistill {
+    if matches!(method, Method::Prc | Method::PrcBevDistill) {
         let src = out
             .join("pretrain")
             .join(Method::Calico.name())

@@ -97,3 +97,60 @@ fn a_finished_cell_with_another_config_is_refused_not_reused() {
     );
     assert!(cell.join("summary.json").is_file());
 }
+
+#[test]
+fn the_ablation_rows_load_what_their_names_say() {
+    use calico_finetune::table::Row;
+    use calico_models::config::Modality;
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = TableConfig {
+        rows: vec![Row::PrcRandCamera, Row::RandCamera, Row::RadCamera],
+        tasks: vec![calico_finetune::Task::Detection],
+        ..TableConfig::quick()
+    };
+    let s = run_table(&cfg, dir.path(), &mut Quiet).unwrap();
+    assert_eq!(s.cells.len(), 3);
+    assert!(s.cells.iter().all(|c| c.nds.is_some()), "{s:?}");
+    // RAD (C) needs the CALICO run; PRC + Rand. Init. a PRC-only run whose one stage is a copy of CALICO's.
+    let pre = dir.path().join("pretrain");
+    let ckpt = |m: &str| std::fs::read(pre.join(m).join("prc/checkpoints/final.safetensors")).unwrap();
+    assert_eq!(ckpt("prc"), ckpt("calico"));
+    assert!(!pre.join("prc/rad").exists());
+    let loaded = |row: Row| -> Vec<String> {
+        let dir = calico_finetune::table::cell_dir(dir.path(), row, calico_finetune::Task::Detection, 0.5, 0);
+        // A random init writes no init.json.
+        let Ok(text) = std::fs::read_to_string(dir.join("init.json")) else {
+            assert!(dir.join("summary.json").is_file(), "{dir:?}");
+            return Vec::new();
+        };
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        v["loaded"]
+            .as_array()
+            .map(|a| {
+                a.iter()
+                    .map(|l| l["prefix"].as_str().unwrap().to_string())
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    assert_eq!(loaded(Row::PrcRandCamera), ["encoders.lidar."]);
+    assert_eq!(loaded(Row::RadCamera), ["encoders.camera."]);
+    assert!(loaded(Row::RandCamera).is_empty());
+    // The camera rows are camera-only models on the table's BEV grid (the geometry the RAD encoder learnt).
+    for row in [Row::RandCamera, Row::RadCamera] {
+        let f = cfg
+            .finetune_config(dir.path(), row, calico_finetune::Task::Detection, 0.5, 0)
+            .unwrap();
+        assert_eq!(f.model.modality, Modality::Camera);
+        assert!(f.model.lidar.is_none() && f.model.fuser.is_none());
+        let grid = &f.model.camera.as_ref().unwrap().vtransform.grid;
+        assert_eq!(grid.x_bound_m, [-51.2, 51.2, 1.6]);
+    }
+    let names: Vec<&str> = Row::EXTRA.iter().map(|r| r.name()).collect();
+    assert_eq!(names, ["prc-randc", "rand-c", "rad-c"]);
+    assert!(
+        Row::EXTRA
+            .iter()
+            .all(|r| Row::from_name(r.name()).ok() == Some(*r) && !Row::ALL.contains(r))
+    );
+}
