@@ -170,3 +170,47 @@ fn switching_a_table_cell_to_camera_only_keeps_its_bev_geometry() {
     let p = FinetuneConfig::preset(Preset::Tiny, Task::Detection, Modality::Camera).unwrap();
     assert_eq!(p.model, tiny_model(Task::Detection, Modality::Camera).unwrap());
 }
+
+#[test]
+fn a_table_can_change_the_camera_image_size_in_both_stages() {
+    use crate::table::{Row, TableConfig};
+    let mut table = TableConfig::tiny();
+    let out = Path::new("runs/t");
+    table.pretrain_overrides.extend(
+        [
+            "data.image.final_size_wh_px=[352, 128]",
+            "camera.vtransform.image_size_hw_px=[128, 352]",
+            "camera.vtransform.feature_size_hw=[16, 44]",
+        ]
+        .map(String::from),
+    );
+    // Only the pre-training side: the fine-tune images still have the preset's size, a clear error.
+    let err = table
+        .finetune_config(out, Row::Calico, Task::Detection, 0.05, 0)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("final_size_wh_px must equal the camera's image size"),
+        "{err}"
+    );
+    table.finetune_overrides.extend(
+        [
+            "data.image_train.final_size_wh_px=[352, 128]",
+            "data.image_test.final_size_wh_px=[352, 128]",
+        ]
+        .map(String::from),
+    );
+    for row in [Row::Calico, Row::RadCamera, Row::RandFusion] {
+        let cell = table.finetune_config(out, row, Task::Detection, 0.05, 0).unwrap();
+        let cam = cell.model.camera.as_ref().unwrap();
+        assert_eq!(cam.vtransform.image_size_hw_px, [128, 352]);
+        assert_eq!(cell.data.image_test.final_size_wh_px, [352, 128]);
+    }
+    // A fine-tune override that breaks the config still fails, at the end.
+    table.finetune_overrides.push("train.batch_size=0".into());
+    assert!(
+        table
+            .finetune_config(out, Row::Calico, Task::Detection, 0.05, 0)
+            .is_err()
+    );
+}

@@ -394,7 +394,10 @@ impl TableConfig {
     ) -> Result<FinetuneConfig> {
         let mut cfg = FinetuneConfig::preset(Preset::Tiny, task, row.modality())?;
         cfg.set_detection_head(Preset::Tiny, self.det_head);
-        let mut cfg = cfg.with_overrides(&self.finetune_overrides)?;
+        // Checked once, below, with the pre-training's encoders in place: an override of the image size
+        // (`data.image_train.final_size_wh_px`) must meet the pre-training's camera, not the preset's.
+        let mut cfg =
+            calico_train::config::with_overrides(&cfg, &self.finetune_overrides, |_| Ok::<(), Error>(()))?;
         // The encoders are exactly the pre-training runs' (same config object), whatever the row.
         let pre = self.pretrain_config(Method::Calico, out)?;
         if cfg.model.lidar.is_some() {

@@ -138,7 +138,7 @@ pub fn run(
         cfg.fraction,
         data.len(),
         scenes.len(),
-        scenes.join(", ")
+        name_list(&scenes, SCENES_SHOWN)
     ));
     let (per_epoch, total) = schedule_steps(cfg, data.len())?;
     let ctx = Ctx {
@@ -235,6 +235,21 @@ pub fn resume(run_dir: &Path, options: &RunOptions, observer: &mut dyn Observer)
         ..options.clone()
     };
     run(&cfg, run_dir, &options, observer)
+}
+
+/// Scene names a run prints on its "label fraction" line (every name is in `summary.json`).
+const SCENES_SHOWN: usize = 6;
+
+/// `names` joined by ", ", the first `shown` only, then how many more there are.
+fn name_list(names: &[String], shown: usize) -> String {
+    if names.len() <= shown {
+        return names.join(", ");
+    }
+    format!(
+        "{}, ... {} more in summary.json",
+        names[..shown].join(", "),
+        names.len() - shown
+    )
 }
 
 fn train_steps(
@@ -355,4 +370,21 @@ pub fn read_summary(run_dir: &Path) -> Result<Option<serde_json::Value>> {
         path,
         reason: e.to_string(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::name_list;
+
+    #[test]
+    fn the_fraction_line_names_a_few_scenes_and_counts_the_rest() {
+        let names: Vec<String> = (0..9).map(|i| format!("scene-{i:04}")).collect();
+        assert_eq!(name_list(&names[..2], 6), "scene-0000, scene-0001");
+        assert_eq!(name_list(&names[..6], 6), names[..6].join(", "));
+        assert_eq!(
+            name_list(&names, 2),
+            "scene-0000, scene-0001, ... 7 more in summary.json"
+        );
+        assert_eq!(name_list(&[], 6), "");
+    }
 }
