@@ -2,9 +2,10 @@
 //!
 //! Layout: tensors `model.<var>` (the weights, named as in the `VarMap`, i.e. BEVFusion's checkpoint keys),
 //! `optim.m.<var>` and `optim.v.<var>` (AdamW moments); the safetensors metadata holds `calico.step`,
-//! `calico.epoch`, `calico.rng` (the ChaCha8 seed, stream and word position) and `calico.extra` (JSON).
+//! `calico.epoch`, `calico.rng` (the ChaCha8 seed, stream and word position) and `calico.extra` (JSON), written
+//! in sorted key order, so the same state gives the same bytes.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
@@ -97,18 +98,61 @@ pub fn save_checkpoint(
     if let Some(opt) = optimizer {
         tensors.extend(opt.state_tensors());
     }
-    let metadata = HashMap::from([
-        ("calico.step".to_string(), meta.step.to_string()),
-        ("calico.epoch".to_string(), meta.epoch.to_string()),
-        ("calico.rng".to_string(), meta.rng.encode()),
-        ("calico.extra".to_string(), meta.extra.to_string()),
+    let metadata = BTreeMap::from([
+        ("calico.step", meta.step.to_string()),
+        ("calico.epoch", meta.epoch.to_string()),
+        ("calico.rng", meta.rng.encode()),
+        ("calico.extra", meta.extra.to_string()),
     ]);
-    let bytes = safetensors::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), Some(metadata))
-        .map_err(|e| Error::BadCheckpoint {
-            path: path.to_path_buf(),
-            reason: e.to_string(),
-        })?;
+    let bad = |reason: String| Error::BadCheckpoint {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let bytes = safetensors::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), None)
+        .map_err(|e| bad(e.to_string()))?;
+    let bytes = with_sorted_metadata(bytes, &metadata).map_err(bad)?;
     write_atomic(path, &bytes)
+}
+
+/// Puts `metadata` into the header of a safetensors buffer written without it, keys in sorted order.
+///
+/// `safetensors::serialize` takes the metadata as a `HashMap` and writes it in that map's (per-process random)
+/// order, so the same weights gave different bytes from run to run. The tensor entries keep the crate's order
+/// (dtype, then name) and their offsets, which count from the end of the header.
+fn with_sorted_metadata(
+    bytes: Vec<u8>,
+    metadata: &BTreeMap<&str, String>,
+) -> std::result::Result<Vec<u8>, String> {
+    const N_LEN: usize = 8;
+    let n = bytes
+        .get(..N_LEN)
+        .and_then(|b| <[u8; N_LEN]>::try_from(b).ok())
+        .map(u64::from_le_bytes)
+        .ok_or("serialized buffer is shorter than its header length")?;
+    let end = usize::try_from(n)
+        .ok()
+        .and_then(|n| n.checked_add(N_LEN))
+        .filter(|&end| end <= bytes.len())
+        .ok_or("serialized header length exceeds the buffer")?;
+    let header = std::str::from_utf8(&bytes[N_LEN..end])
+        .map_err(|e| format!("serialized header is not UTF-8: {e}"))?
+        .trim_end_matches(' ');
+    let rest = header
+        .strip_prefix('{')
+        .ok_or("serialized header is not a JSON object")?;
+    let md = serde_json::to_string(metadata).map_err(|e| e.to_string())?;
+    let sep = if rest.trim_start().starts_with('}') {
+        ""
+    } else {
+        ","
+    };
+    let mut out_header = format!("{{\"__metadata__\":{md}{sep}{rest}").into_bytes();
+    out_header.resize(out_header.len().next_multiple_of(N_LEN), b' ');
+    let mut out = Vec::with_capacity(N_LEN + out_header.len() + bytes.len() - end);
+    out.extend((out_header.len() as u64).to_le_bytes());
+    out.extend(out_header);
+    out.extend(&bytes[end..]);
+    Ok(out)
 }
 
 /// A checkpoint read back from disk.

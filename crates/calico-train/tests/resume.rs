@@ -236,3 +236,58 @@ fn lr_scale_moves_a_group_proportionally_and_zero_freezes_it() {
     assert!(opt.set_lr_scale("fc1.", -1.0).is_err());
     assert!(opt.set_lr_scale("fc1.", f64::NAN).is_err());
 }
+
+#[test]
+fn the_same_state_gives_the_same_checkpoint_bytes_with_sorted_metadata() {
+    let dir = tempfile::tempdir().unwrap();
+    let device = Device::Cpu;
+    let s = setup();
+    let mut opt = AdamW::new(&s.varmap, AdamWConfig::calico_pretrain()).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    train_step(&s, &mut opt, &mut rng, 4);
+    let meta = CheckpointMeta {
+        step: 1,
+        epoch: 0,
+        rng: RngState::of(&rng),
+        extra: serde_json::json!({"stage": "prc", "best": 0.5}),
+    };
+    // The metadata used to go through a HashMap, whose order differs between maps: eight saves would have
+    // disagreed with near certainty.
+    let files: Vec<Vec<u8>> = (0..8)
+        .map(|i| {
+            let path = dir.path().join(format!("c{i}.safetensors"));
+            save_checkpoint(&path, &s.varmap, Some(&opt), &meta).unwrap();
+            std::fs::read(&path).unwrap()
+        })
+        .collect();
+    assert!(files.iter().all(|f| f == &files[0]));
+    let n = u64::from_le_bytes(files[0][..8].try_into().unwrap()) as usize;
+    assert_eq!(n % 8, 0);
+    let header = std::str::from_utf8(&files[0][8..8 + n]).unwrap();
+    assert!(
+        header.starts_with(r#"{"__metadata__":{"calico.epoch":"0","calico.extra":"#),
+        "{header}"
+    );
+    let keys: Vec<usize> = ["calico.epoch", "calico.extra", "calico.rng", "calico.step"]
+        .iter()
+        .map(|k| header.find(k).unwrap())
+        .collect();
+    assert!(keys.windows(2).all(|w| w[0] < w[1]), "{header}");
+    // The independent reader accepts the rewritten header and finds every tensor's bytes.
+    let st = safetensors::SafeTensors::deserialize(&files[0]).unwrap();
+    assert_eq!(st.len(), 3 * calico_train::named_vars(&s.varmap).len());
+    // And ours restores the exact weights and metadata.
+    let path = dir.path().join("c0.safetensors");
+    let ckpt = LoadedCheckpoint::read(&path, &device).unwrap();
+    assert_eq!(ckpt.meta, meta);
+    let back = setup();
+    for (_, var) in calico_train::named_vars(&back.varmap) {
+        var.set(&var.as_tensor().zeros_like().unwrap()).unwrap();
+    }
+    ckpt.restore_model(&back.varmap).unwrap();
+    assert_eq!(weights(&back.varmap), weights(&s.varmap));
+    // A model with no variables still gives a readable file.
+    let empty = dir.path().join("empty.safetensors");
+    save_checkpoint(&empty, &VarMap::new(), None, &meta).unwrap();
+    assert_eq!(LoadedCheckpoint::read(&empty, &device).unwrap().meta, meta);
+}
