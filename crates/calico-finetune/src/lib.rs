@@ -26,7 +26,8 @@
 //! - [`FinetunedModel`] opens a run folder for inference: evaluation samples, detections, submission,
 //!   metrics (the API the robustness harness builds on).
 //! - [`table`]: the paper's label-efficiency table in miniature (pre-training every method, fine-tuning every
-//!   row × fraction × seed, mean ± std, Markdown, JSON and PNG).
+//!   row × fraction × seed, mean ± std, Markdown, JSON and PNG), with [`paired`]: the per-seed differences
+//!   between rows that test the paper's claims (CALICO ≥ PRC > Rand. Init.), Student's t and its p-value.
 //!
 //! A key design decision: a training batch is a pure function of `(seed, epoch, batch index)`, as in
 //! calico-pretrain. The keyframe order of an epoch, every augmentation and every image warp come from ChaCha8
@@ -63,6 +64,7 @@ mod config;
 mod data;
 mod error;
 mod model;
+pub mod paired;
 mod predict;
 pub mod table;
 mod table_report;

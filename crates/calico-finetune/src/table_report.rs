@@ -1,5 +1,5 @@
 //! Assembling the label-efficiency table from its cells: mean ± sample standard deviation over seeds, the
-//! Markdown table, `table.json` and the plots.
+//! paired differences between rows ([`crate::paired`]), the Markdown table, `table.json` and the plots.
 
 use std::path::Path;
 
@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::Task;
 use crate::error::{Error, Result, io_err};
+use crate::paired::{paired_diffs, paired_markdown};
 use crate::predict::EvalOutcome;
 use crate::table::{Row, TableConfig, outcome_values};
 
@@ -152,14 +153,19 @@ pub fn aggregate(cfg: &TableConfig, cells: &[CellResult]) -> Vec<Aggregate> {
     out
 }
 
-fn cell_text(v: Option<(f64, f64)>) -> String {
-    v.map_or_else(
-        || "–".to_string(),
-        |(m, s)| format!("{:.1} ± {:.1}", 100.0 * m, 100.0 * s),
-    )
+/// `mean ± std` (×100) over the `n` of `total` seeds; a partial entry says how many seeds it has, and a one-seed
+/// entry of a multi-seed table has no spread to show.
+fn cell_text(v: Option<(f64, f64)>, n: usize, total: usize) -> String {
+    match v {
+        None => "–".to_string(),
+        Some((m, _)) if n == 1 && total > 1 => format!("{:.1} (1 of {total} seeds)", 100.0 * m),
+        Some((m, s)) if n < total => format!("{:.1} ± {:.1} ({n} of {total} seeds)", 100.0 * m, 100.0 * s),
+        Some((m, s)) => format!("{:.1} ± {:.1}", 100.0 * m, 100.0 * s),
+    }
 }
 
-/// The Markdown table: one row per table row; per fraction NDS, mAP, mIoU (×100, mean ± std over seeds).
+/// The Markdown table: one row per table row; per fraction NDS, mAP, mIoU (×100, mean ± std over seeds; an entry
+/// with fewer seeds than the table's says how many it has).
 pub fn markdown(cfg: &TableConfig, aggs: &[Aggregate]) -> String {
     let mut s = String::from("| row |");
     let mut rule = String::from("|---|");
@@ -175,12 +181,14 @@ pub fn markdown(cfg: &TableConfig, aggs: &[Aggregate]) -> String {
         s.push_str(&format!("| {} |", row.label()));
         for &f in &cfg.fractions {
             let a = aggs.iter().find(|a| a.row == row && a.fraction == f);
-            let (n, m, i) = a.map_or((None, None, None), |a| (a.nds, a.map, a.miou));
+            let (n, m, i, (det, seg)) =
+                a.map_or((None, None, None, (0, 0)), |a| (a.nds, a.map, a.miou, a.seeds));
+            let total = cfg.seeds.len();
             s.push_str(&format!(
                 " {} | {} | {} |",
-                cell_text(n),
-                cell_text(m),
-                cell_text(i)
+                cell_text(n, det, total),
+                cell_text(m, det, total),
+                cell_text(i, seg, total)
             ));
         }
         s.push('\n');
@@ -199,12 +207,14 @@ pub fn markdown(cfg: &TableConfig, aggs: &[Aggregate]) -> String {
     s
 }
 
-/// Writes `table.md`, `table.json`, `table.png` (NDS vs label fraction) and `table_miou.png` into `out`.
+/// Writes `table.md` (the table, then the paired differences), `table.json` (`aggregates`, `paired`, `cells`),
+/// `table.png` (NDS vs label fraction) and `table_miou.png` into `out`.
 pub fn write_reports(cfg: &TableConfig, out: &Path, cells: &[CellResult]) -> Result<()> {
     let aggs = aggregate(cfg, cells);
-    let md = markdown(cfg, &aggs);
+    let paired = paired_diffs(cfg, cells);
+    let md = markdown(cfg, &aggs) + &paired_markdown(&paired);
     calico_train::write_atomic(&out.join("table.md"), md.as_bytes())?;
-    let json = serde_json::json!({"aggregates": aggs, "cells": cells});
+    let json = serde_json::json!({"aggregates": aggs, "paired": paired, "cells": cells});
     let text = serde_json::to_string_pretty(&json).map_err(|e| Error::InvalidArgument(e.to_string()))?;
     calico_train::write_atomic(&out.join("table.json"), text.as_bytes())?;
     for (file, title, metric, pick) in [
@@ -302,7 +312,26 @@ mod tests {
             md.contains("| Rand. Init. (L) | 20.0 ± 10.0 | 10.0 ± 5.0 | – |"),
             "{md}"
         );
-        assert!(md.contains("| CALICO (L+C) | – | – | 40.0 ± 0.0 |"), "{md}");
+        assert!(
+            md.contains(&format!(
+                "| CALICO (L+C) | – | – | 40.0 (1 of {} seeds) |",
+                cfg.seeds.len()
+            )),
+            "{md}"
+        );
+        cfg.seeds = vec![0, 1, 2, 3];
+        let md = markdown(&cfg, &aggregate(&cfg, &cells));
+        assert!(
+            md.contains("| Rand. Init. (L) | 20.0 ± 10.0 (3 of 4 seeds) |"),
+            "{md}"
+        );
+        cfg.seeds = vec![0];
+        let md = markdown(&cfg, &aggregate(&cfg, &cells[3..]));
+        assert!(
+            md.contains("| CALICO (L+C) | – | – | 40.0 ± 0.0 |"),
+            "one-seed table: {md}"
+        );
+        cfg.seeds = vec![0, 1, 2];
         assert_eq!(mean_std(&[]), None);
         let dir = tempfile::tempdir().unwrap();
         write_reports(&cfg, dir.path(), &cells).unwrap();
