@@ -27,7 +27,8 @@
 //!   metrics (the API the robustness harness builds on).
 //! - [`table`]: the paper's label-efficiency table in miniature (pre-training every method, fine-tuning every
 //!   row × fraction × seed, mean ± std, Markdown, JSON and PNG), with [`paired`]: the per-seed differences
-//!   between rows that test the paper's claims (CALICO ≥ PRC > Rand. Init.), Student's t and its p-value.
+//!   between rows that test the paper's claims (CALICO ≥ PRC > Rand. Init.), Student's t and its p-value, in
+//!   the headline metrics and per class.
 //!
 //! A key design decision: a training batch is a pure function of `(seed, epoch, batch index)`, as in
 //! calico-pretrain. The keyframe order of an epoch, every augmentation and every image warp come from ChaCha8

@@ -64,26 +64,11 @@ impl Metric {
             Metric::Miou => c.miou,
         }
     }
-
-    fn task(self) -> Task {
-        match self {
-            Metric::Nds | Metric::Map => Task::Detection,
-            Metric::Miou => Task::Segmentation,
-        }
-    }
 }
 
-/// One paired comparison `a − b` at one label fraction and metric.
+/// The statistics of one paired comparison: the per-seed differences `a − b` and Student's t test of their mean.
 #[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct PairedDiff {
-    /// The row subtracted from.
-    pub a: Row,
-    /// The row subtracted.
-    pub b: Row,
-    /// Label fraction.
-    pub fraction: f64,
-    /// Metric.
-    pub metric: Metric,
+pub struct PairedStats {
     /// Seeds present in both rows, ascending.
     pub seeds: Vec<u64>,
     /// `a − b` per seed (same order as `seeds`; metric units, not ×100).
@@ -98,53 +83,145 @@ pub struct PairedDiff {
     pub p_two_sided: Option<f64>,
 }
 
+impl PairedStats {
+    /// The statistics of `(seed, a − b)` pairs (in seed order); `None` when there are none.
+    pub fn from_pairs(pairs: &[(u64, f64)]) -> Option<Self> {
+        let diffs: Vec<f64> = pairs.iter().map(|p| p.1).collect();
+        let (mean, std) = crate::table_report::mean_std(&diffs)?;
+        let n = diffs.len() as f64;
+        let t = (diffs.len() > 1 && std > 0.0).then(|| mean / (std / n.sqrt()));
+        Some(PairedStats {
+            seeds: pairs.iter().map(|p| p.0).collect(),
+            diffs,
+            mean,
+            std,
+            t,
+            p_two_sided: t.map(|t| student_t_two_sided_p(t, n - 1.0)),
+        })
+    }
+}
+
+/// One paired comparison `a − b` at one label fraction and metric.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PairedDiff {
+    /// The row subtracted from.
+    pub a: Row,
+    /// The row subtracted.
+    pub b: Row,
+    /// Label fraction.
+    pub fraction: f64,
+    /// Metric.
+    pub metric: Metric,
+    /// The per-seed differences and their test.
+    #[serde(flatten)]
+    pub stats: PairedStats,
+}
+
+/// One paired comparison `a − b` of one class's AP (detection) or best IoU (segmentation).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ClassPairedDiff {
+    /// The row subtracted from.
+    pub a: Row,
+    /// The row subtracted.
+    pub b: Row,
+    /// Label fraction.
+    pub fraction: f64,
+    /// Task (detection: AP; segmentation: IoU).
+    pub task: Task,
+    /// Class name.
+    pub class: String,
+    /// The per-seed differences and their test.
+    #[serde(flatten)]
+    pub stats: PairedStats,
+}
+
+/// The comparisons of [`COMPARISONS`] whose rows are both in `cfg`.
+fn present(cfg: &TableConfig) -> impl Iterator<Item = (Row, Row)> + '_ {
+    COMPARISONS
+        .into_iter()
+        .filter(|(a, b)| cfg.rows.contains(a) && cfg.rows.contains(b))
+}
+
+/// The table's seeds, ascending and without repeats.
+fn sorted_seeds(cfg: &TableConfig) -> Vec<u64> {
+    let mut seeds = cfg.seeds.clone();
+    seeds.sort_unstable();
+    seeds.dedup();
+    seeds
+}
+
+/// The finished cell of `(row, task, fraction, seed)`.
+fn find(cells: &[CellResult], row: Row, task: Task, fraction: f64, seed: u64) -> Option<&CellResult> {
+    cells
+        .iter()
+        .find(|c| c.row == row && c.task == task && c.fraction == fraction && c.seed == seed)
+}
+
 /// Every comparison of [`COMPARISONS`] whose rows are both in `cfg` and share at least one finished seed, per
 /// label fraction and metric, in comparison, fraction and metric order.
 pub fn paired_diffs(cfg: &TableConfig, cells: &[CellResult]) -> Vec<PairedDiff> {
+    let seeds = sorted_seeds(cfg);
     let mut out = Vec::new();
-    let pick = |row: Row, fraction: f64, metric: Metric, seed: u64| {
-        cells
-            .iter()
-            .find(|c| c.row == row && c.task == metric.task() && c.fraction == fraction && c.seed == seed)
-            .and_then(|c| metric.value(c))
-    };
-    for (a, b) in COMPARISONS {
-        if !cfg.rows.contains(&a) || !cfg.rows.contains(&b) {
-            continue;
-        }
+    for (a, b) in present(cfg) {
         for &fraction in &cfg.fractions {
             for &task in &cfg.tasks {
                 for &metric in Metric::of(task) {
-                    let mut seeds: Vec<u64> = cfg.seeds.clone();
-                    seeds.sort_unstable();
-                    seeds.dedup();
+                    let value = |row: Row, seed: u64| metric.value(find(cells, row, task, fraction, seed)?);
                     let pairs: Vec<(u64, f64)> = seeds
-                        .into_iter()
-                        .filter_map(|s| {
-                            Some((s, pick(a, fraction, metric, s)? - pick(b, fraction, metric, s)?))
-                        })
+                        .iter()
+                        .filter_map(|&s| Some((s, value(a, s)? - value(b, s)?)))
                         .collect();
-                    if pairs.is_empty() {
-                        continue;
+                    if let Some(stats) = PairedStats::from_pairs(&pairs) {
+                        out.push(PairedDiff {
+                            a,
+                            b,
+                            fraction,
+                            metric,
+                            stats,
+                        });
                     }
-                    let diffs: Vec<f64> = pairs.iter().map(|p| p.1).collect();
-                    let Some((mean, std)) = crate::table_report::mean_std(&diffs) else {
-                        continue;
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The per-class paired differences of every comparison [`paired_diffs`] reports, per label fraction and task:
+/// one per class of row `a`'s cells (in their evaluation order) that both rows have at a common seed. Where the
+/// table's headline metric averages classes of very different difficulty, these show which classes move.
+pub fn per_class_paired_diffs(cfg: &TableConfig, cells: &[CellResult]) -> Vec<ClassPairedDiff> {
+    let seeds = sorted_seeds(cfg);
+    let mut out = Vec::new();
+    for (a, b) in present(cfg) {
+        for &fraction in &cfg.fractions {
+            for &task in &cfg.tasks {
+                let cell = |row: Row, seed: u64| find(cells, row, task, fraction, seed);
+                let classes: Vec<String> = seeds
+                    .iter()
+                    .filter_map(|&s| cell(a, s))
+                    .find(|c| !c.per_class.is_empty())
+                    .map(|c| c.per_class.iter().map(|v| v.class.clone()).collect())
+                    .unwrap_or_default();
+                for class in classes {
+                    let value = |row: Row, seed: u64| {
+                        let c = cell(row, seed)?;
+                        c.per_class.iter().find(|v| v.class == class).map(|v| v.value)
                     };
-                    let n = diffs.len() as f64;
-                    let t = (diffs.len() > 1 && std > 0.0).then(|| mean / (std / n.sqrt()));
-                    out.push(PairedDiff {
-                        a,
-                        b,
-                        fraction,
-                        metric,
-                        seeds: pairs.iter().map(|p| p.0).collect(),
-                        diffs,
-                        mean,
-                        std,
-                        t,
-                        p_two_sided: t.map(|t| student_t_two_sided_p(t, n - 1.0)),
-                    });
+                    let pairs: Vec<(u64, f64)> = seeds
+                        .iter()
+                        .filter_map(|&s| Some((s, value(a, s)? - value(b, s)?)))
+                        .collect();
+                    if let Some(stats) = PairedStats::from_pairs(&pairs) {
+                        out.push(ClassPairedDiff {
+                            a,
+                            b,
+                            fraction,
+                            task,
+                            class,
+                            stats,
+                        });
+                    }
                 }
             }
         }
@@ -163,19 +240,84 @@ pub fn paired_markdown(diffs: &[PairedDiff]) -> String {
          | a − b | labels | metric | n | mean | t | p | per seed |\n|---|---|---|---:|---:|---:|---:|---|\n",
     );
     for d in diffs {
-        let per_seed: Vec<String> = d.diffs.iter().map(|v| format!("{:+.2}", 100.0 * v)).collect();
+        let d_stats = &d.stats;
+        let per_seed: Vec<String> = d_stats
+            .diffs
+            .iter()
+            .map(|v| format!("{:+.2}", 100.0 * v))
+            .collect();
         s.push_str(&format!(
             "| {} − {} | {}% | {} | {} | {:+.2} | {} | {} | {} |\n",
             d.a.label(),
             d.b.label(),
             100.0 * d.fraction,
             d.metric.label(),
-            d.diffs.len(),
-            100.0 * d.mean,
-            d.t.map_or_else(|| "–".to_string(), |t| format!("{t:.2}")),
-            d.p_two_sided.map_or_else(|| "–".to_string(), format_p),
+            d_stats.diffs.len(),
+            100.0 * d_stats.mean,
+            d_stats.t.map_or_else(|| "–".to_string(), |t| format!("{t:.2}")),
+            d_stats.p_two_sided.map_or_else(|| "–".to_string(), format_p),
             per_seed.join(", ")
         ));
+    }
+    s
+}
+
+/// The Markdown section of the per-class paired differences (empty when there are none): per task a table with
+/// a line per comparison and label fraction and a column per class, each entry the mean a − b (×100) and its
+/// two-sided p.
+pub fn per_class_markdown(diffs: &[ClassPairedDiff]) -> String {
+    let mut s = String::new();
+    for task in [Task::Detection, Task::Segmentation] {
+        let of_task: Vec<&ClassPairedDiff> = diffs.iter().filter(|d| d.task == task).collect();
+        let mut classes: Vec<&str> = Vec::new();
+        let mut groups: Vec<(Row, Row, f64)> = Vec::new();
+        for d in &of_task {
+            if !classes.contains(&d.class.as_str()) {
+                classes.push(&d.class);
+            }
+            if !groups.contains(&(d.a, d.b, d.fraction)) {
+                groups.push((d.a, d.b, d.fraction));
+            }
+        }
+        if groups.is_empty() {
+            continue;
+        }
+        let what = match task {
+            Task::Detection => "AP",
+            Task::Segmentation => "IoU (best over the thresholds)",
+        };
+        s.push_str(&format!(
+            "\nPer-class {what}, a − b at the same fine-tune seed (×100: mean, and in brackets the two-sided p of \
+             the paired t test):\n\n| a − b | labels | n | {} |\n|---|---|---:|{}\n",
+            classes.join(" | "),
+            "---:|".repeat(classes.len())
+        ));
+        for (a, b, fraction) in groups {
+            let group: Vec<&&ClassPairedDiff> = of_task
+                .iter()
+                .filter(|d| d.a == a && d.b == b && d.fraction == fraction)
+                .collect();
+            let n = group.iter().map(|d| d.stats.diffs.len()).max().unwrap_or(0);
+            let entries: Vec<String> = classes
+                .iter()
+                .map(|&c| {
+                    group.iter().find(|d| d.class == c).map_or_else(
+                        || "–".to_string(),
+                        |d| {
+                            let p = d.stats.p_two_sided.map_or_else(|| "–".to_string(), format_p);
+                            format!("{:+.1} ({p})", 100.0 * d.stats.mean)
+                        },
+                    )
+                })
+                .collect();
+            s.push_str(&format!(
+                "| {} − {} | {}% | {n} | {} |\n",
+                a.label(),
+                b.label(),
+                100.0 * fraction,
+                entries.join(" | ")
+            ));
+        }
     }
     s
 }
@@ -310,6 +452,7 @@ mod tests {
             train_s: 1.0,
             eval_s: 1.0,
             last_loss: None,
+            per_class: Vec::new(),
         }
     }
 
@@ -339,18 +482,18 @@ mod tests {
             (nds.a, nds.b, nds.metric),
             (Row::Prc, Row::RandLidar, Metric::Nds)
         );
-        assert_eq!(nds.seeds, vec![0, 1, 2], "seed 3 has no Rand. Init. cell");
+        assert_eq!(nds.stats.seeds, vec![0, 1, 2], "seed 3 has no Rand. Init. cell");
         let want = [0.01, 0.03, 0.03];
-        for (got, want) in nds.diffs.iter().zip(want) {
-            assert!((got - want).abs() < 1e-12, "{:?}", nds.diffs);
+        for (got, want) in nds.stats.diffs.iter().zip(want) {
+            assert!((got - want).abs() < 1e-12, "{:?}", nds.stats.diffs);
         }
         let mean = 0.07 / 3.0;
-        assert!((nds.mean - mean).abs() < 1e-12);
+        assert!((nds.stats.mean - mean).abs() < 1e-12);
         let std = ((0.01f64 - mean).powi(2) + 2.0 * (0.03 - mean).powi(2)).sqrt() / 2f64.sqrt();
-        assert!((nds.std - std).abs() < 1e-12);
+        assert!((nds.stats.std - std).abs() < 1e-12);
         let t = mean / (std / 3f64.sqrt());
-        assert!((nds.t.unwrap() - t).abs() < 1e-9);
-        assert!(nds.p_two_sided.unwrap() > 0.01 && nds.p_two_sided.unwrap() < 0.2);
+        assert!((nds.stats.t.unwrap() - t).abs() < 1e-9);
+        assert!(nds.stats.p_two_sided.unwrap() > 0.01 && nds.stats.p_two_sided.unwrap() < 0.2);
         // The mAP differences have a zero and no common sign; a one-seed or spread-free difference has no t.
         assert_eq!(diffs[1].metric, Metric::Map);
         let md = paired_markdown(&diffs);
@@ -363,10 +506,97 @@ mod tests {
         assert!(md.contains("| +1.00, +3.00, +3.00 |"), "{md}");
         let one = paired_diffs(&cfg, &cells[..4]);
         assert_eq!(
-            (one[0].seeds.len(), one[0].t, one[0].p_two_sided),
+            (one[0].stats.seeds.len(), one[0].stats.t, one[0].stats.p_two_sided),
             (1, None, None)
         );
         assert!(paired_markdown(&one).contains("| 1 | +1.00 | – | – | +1.00 |"));
         assert_eq!(paired_markdown(&[]), "");
+    }
+
+    fn with_classes(mut c: CellResult, values: &[(&str, f64)]) -> CellResult {
+        c.per_class = values
+            .iter()
+            .map(|&(class, value)| crate::table_report::ClassValue {
+                class: class.to_string(),
+                value,
+            })
+            .collect();
+        c
+    }
+
+    #[test]
+    fn per_class_differences_follow_row_a_classes_and_pair_by_seed() {
+        let mut cfg = TableConfig::tiny();
+        cfg.rows = vec![Row::RandLidar, Row::Prc];
+        cfg.fractions = vec![0.05];
+        cfg.tasks = vec![Task::Detection, Task::Segmentation];
+        cfg.seeds = vec![2, 0, 1];
+        let (det, seg) = (Task::Detection, Task::Segmentation);
+        let cells = vec![
+            with_classes(
+                cell(Row::Prc, det, 0, 0.2, 0.2),
+                &[("car", 0.50), ("pedestrian", 0.40)],
+            ),
+            with_classes(
+                cell(Row::Prc, det, 1, 0.2, 0.2),
+                &[("car", 0.55), ("pedestrian", 0.44)],
+            ),
+            with_classes(
+                cell(Row::Prc, det, 2, 0.2, 0.2),
+                &[("car", 0.60), ("pedestrian", 0.30)],
+            ),
+            // Rand. Init. has no pedestrian at seed 1 and no cell at seed 2.
+            with_classes(
+                cell(Row::RandLidar, det, 0, 0.2, 0.2),
+                &[("pedestrian", 0.30), ("car", 0.45)],
+            ),
+            with_classes(cell(Row::RandLidar, det, 1, 0.2, 0.2), &[("car", 0.52)]),
+            with_classes(cell(Row::Prc, seg, 0, 0.3, 0.0), &[("drivable_area", 0.7)]),
+            with_classes(cell(Row::RandLidar, seg, 0, 0.3, 0.0), &[("drivable_area", 0.6)]),
+        ];
+        let diffs = per_class_paired_diffs(&cfg, &cells);
+        let got: Vec<(Task, &str, &[u64])> = diffs
+            .iter()
+            .map(|d| (d.task, d.class.as_str(), d.stats.seeds.as_slice()))
+            .collect();
+        assert_eq!(
+            got,
+            vec![
+                (det, "car", &[0u64, 1][..]),
+                (det, "pedestrian", &[0][..]),
+                (seg, "drivable_area", &[0][..]),
+            ],
+            "classes in row a's order, seeds ascending and shared"
+        );
+        let car = &diffs[0].stats;
+        assert!((car.diffs[0] - 0.05).abs() < 1e-12 && (car.diffs[1] - 0.03).abs() < 1e-12);
+        assert!((car.mean - 0.04).abs() < 1e-12);
+        let t = 0.04 / ((0.02f64 / 2f64.sqrt()) / 2f64.sqrt());
+        assert!((car.t.unwrap() - t).abs() < 1e-9, "{car:?}");
+        let md = per_class_markdown(&diffs);
+        assert!(md.contains("| a − b | labels | n | car | pedestrian |"), "{md}");
+        let p = format_p(car.p_two_sided.unwrap());
+        assert!(
+            md.contains(&format!(
+                "| PRC (L) − Rand. Init. (L) | 5% | 2 | +4.0 ({p}) | +10.0 (–) |"
+            )),
+            "{md}"
+        );
+        assert!(md.contains("Per-class IoU"), "{md}");
+        assert!(
+            md.contains("| PRC (L) − Rand. Init. (L) | 5% | 1 | +10.0 (–) |"),
+            "{md}"
+        );
+        // Cells without per-class values (Waymo, older tables) give no per-class section.
+        let bare: Vec<CellResult> = cells
+            .iter()
+            .cloned()
+            .map(|mut c| {
+                c.per_class.clear();
+                c
+            })
+            .collect();
+        assert!(per_class_paired_diffs(&cfg, &bare).is_empty());
+        assert_eq!(per_class_markdown(&[]), "");
     }
 }

@@ -3,12 +3,13 @@
 
 use std::path::Path;
 
+use calico_data::DetectionClass;
 use calico_train::Series;
 use serde::{Deserialize, Serialize};
 
 use crate::config::Task;
 use crate::error::{Error, Result, io_err};
-use crate::paired::{paired_diffs, paired_markdown};
+use crate::paired::{paired_diffs, paired_markdown, per_class_markdown, per_class_paired_diffs};
 use crate::predict::EvalOutcome;
 use crate::table::{Row, TableConfig, outcome_values};
 
@@ -35,6 +36,65 @@ pub struct CellResult {
     pub eval_s: f64,
     /// Last training loss.
     pub last_loss: Option<f64>,
+    /// Per class, in the evaluation's class order: AP over the four matching distances (detection) or the best
+    /// IoU over the thresholds (segmentation); empty for Waymo and for tables written before it was recorded.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub per_class: Vec<ClassValue>,
+}
+
+/// One class's value in a cell: AP (detection) or best IoU (segmentation).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClassValue {
+    /// Class name (`car`, `drivable_area`, ...).
+    pub class: String,
+    /// AP or IoU, in `[0, 1]`.
+    pub value: f64,
+}
+
+impl ClassValue {
+    fn new(class: &str, value: f64) -> Self {
+        ClassValue {
+            class: class.to_string(),
+            value,
+        }
+    }
+}
+
+/// The per-class values of an evaluation.
+fn outcome_classes(m: &EvalOutcome) -> Vec<ClassValue> {
+    match m {
+        EvalOutcome::Detection(r) => r
+            .per_class
+            .0
+            .iter()
+            .map(|(k, c)| ClassValue::new(k, c.ap))
+            .collect(),
+        EvalOutcome::Segmentation(s) => s
+            .per_class
+            .iter()
+            .map(|c| ClassValue::new(&c.class, c.iou_max))
+            .collect(),
+        EvalOutcome::Waymo(_) => Vec::new(),
+    }
+}
+
+/// The per-class values of a `metrics.json` document: detection's `per_class` object (`AP`, read in the
+/// benchmark's class order) or segmentation's `per_class` array (`class`, `iou_max`).
+fn json_classes(m: &serde_json::Value) -> Vec<ClassValue> {
+    match &m["per_class"] {
+        serde_json::Value::Object(map) => DetectionClass::ALL
+            .iter()
+            .filter_map(|c| {
+                let ap = map.get(c.name())?.get("AP")?.as_f64()?;
+                Some(ClassValue::new(c.name(), ap))
+            })
+            .collect(),
+        serde_json::Value::Array(list) => list
+            .iter()
+            .filter_map(|c| Some(ClassValue::new(c["class"].as_str()?, c["iou_max"].as_f64()?)))
+            .collect(),
+        _ => Vec::new(),
+    }
 }
 
 impl CellResult {
@@ -62,6 +122,7 @@ impl CellResult {
             train_s,
             eval_s,
             last_loss,
+            per_class: outcome_classes(metrics),
         }
     }
 
@@ -87,6 +148,7 @@ impl CellResult {
             train_s: g("train_wall_s"),
             eval_s: g("eval_wall_s"),
             last_loss: s.get("last_loss").and_then(|v| v.as_f64()),
+            per_class: json_classes(m),
         }))
     }
 }
@@ -207,14 +269,20 @@ pub fn markdown(cfg: &TableConfig, aggs: &[Aggregate]) -> String {
     s
 }
 
-/// Writes `table.md` (the table, then the paired differences), `table.json` (`aggregates`, `paired`, `cells`),
-/// `table.png` (NDS vs label fraction) and `table_miou.png` into `out`.
+/// Writes `table.md` (the table, the paired differences, then per class), `table.json` (`aggregates`, `paired`,
+/// `paired_per_class`, `cells`), `table.png` (NDS vs label fraction) and `table_miou.png` into `out`.
 pub fn write_reports(cfg: &TableConfig, out: &Path, cells: &[CellResult]) -> Result<()> {
     let aggs = aggregate(cfg, cells);
     let paired = paired_diffs(cfg, cells);
-    let md = markdown(cfg, &aggs) + &paired_markdown(&paired);
+    let per_class = per_class_paired_diffs(cfg, cells);
+    let md = markdown(cfg, &aggs) + &paired_markdown(&paired) + &per_class_markdown(&per_class);
     calico_train::write_atomic(&out.join("table.md"), md.as_bytes())?;
-    let json = serde_json::json!({"aggregates": aggs, "paired": paired, "cells": cells});
+    let json = serde_json::json!({
+        "aggregates": aggs,
+        "paired": paired,
+        "paired_per_class": per_class,
+        "cells": cells,
+    });
     let text = serde_json::to_string_pretty(&json).map_err(|e| Error::InvalidArgument(e.to_string()))?;
     calico_train::write_atomic(&out.join("table.json"), text.as_bytes())?;
     for (file, title, metric, pick) in [
@@ -286,6 +354,7 @@ mod tests {
             train_s: 1.0,
             eval_s: 1.0,
             last_loss: None,
+            per_class: Vec::new(),
         }
     }
 
@@ -294,12 +363,13 @@ mod tests {
         let mut cfg = TableConfig::tiny();
         cfg.rows = vec![Row::RandLidar, Row::Calico];
         cfg.fractions = vec![0.05, 0.1];
-        let cells = vec![
+        let mut cells = vec![
             cell(Row::RandLidar, Task::Detection, 0.05, 0, 0.10),
             cell(Row::RandLidar, Task::Detection, 0.05, 1, 0.20),
             cell(Row::RandLidar, Task::Detection, 0.05, 2, 0.30),
             cell(Row::Calico, Task::Segmentation, 0.05, 0, 0.40),
         ];
+        cells[0].per_class = vec![ClassValue::new("car", 0.25)];
         let aggs = aggregate(&cfg, &cells);
         assert_eq!(aggs.len(), 4);
         let (m, s) = aggs[0].nds.unwrap();
@@ -337,5 +407,47 @@ mod tests {
         write_reports(&cfg, dir.path(), &cells).unwrap();
         assert_eq!(read_cells(&dir.path().join("table.json")).unwrap(), cells);
         assert!(dir.path().join("table.png").is_file() && dir.path().join("table_miou.png").is_file());
+    }
+
+    #[test]
+    fn a_cell_reads_its_per_class_values_from_the_summary() {
+        let dir = tempfile::tempdir().unwrap();
+        let write = |metrics: serde_json::Value| {
+            let summary = serde_json::json!({"train_wall_s": 3.0, "eval_wall_s": 1.0, "metrics": metrics});
+            std::fs::write(dir.path().join("summary.json"), summary.to_string()).unwrap();
+        };
+        // Detection: an object keyed by class, read back in the benchmark's class order whatever the file's.
+        write(serde_json::json!({
+            "NDS": 0.3, "mAP": 0.2,
+            "per_class": {"pedestrian": {"AP": 0.4, "ATE": 0.1}, "car": {"AP": 0.5}, "bogus": {"AP": 1.0}},
+        }));
+        let c = CellResult::read(dir.path(), Row::Prc, Task::Detection, 0.05, 0)
+            .unwrap()
+            .unwrap();
+        assert_eq!((c.nds, c.map, c.train_s), (Some(0.3), Some(0.2), 3.0));
+        let names: Vec<(&str, f64)> = c.per_class.iter().map(|v| (v.class.as_str(), v.value)).collect();
+        assert_eq!(names, vec![("car", 0.5), ("pedestrian", 0.4)]);
+        // Segmentation: the per-class array's best IoU, in the file's order.
+        write(serde_json::json!({
+            "mIoU": 0.5,
+            "per_class": [{"class": "lane", "iou": [0.1], "iou_max": 0.2}, {"class": "drivable_area", "iou_max": 0.8}],
+        }));
+        let c = CellResult::read(dir.path(), Row::Prc, Task::Segmentation, 0.05, 0)
+            .unwrap()
+            .unwrap();
+        let names: Vec<(&str, f64)> = c.per_class.iter().map(|v| (v.class.as_str(), v.value)).collect();
+        assert_eq!(
+            (c.miou, names),
+            (Some(0.5), vec![("lane", 0.2), ("drivable_area", 0.8)])
+        );
+        // A table.json of cells without per-class values still reads.
+        let old = serde_json::json!({"cells": [{
+            "row": "prc", "task": "det", "fraction": 0.05, "seed": 0, "nds": 0.3, "map": 0.2, "miou": null,
+            "train_s": 1.0, "eval_s": 1.0, "last_loss": null,
+        }]});
+        let path = dir.path().join("table.json");
+        std::fs::write(&path, old.to_string()).unwrap();
+        let cells = read_cells(&path).unwrap();
+        assert!(cells[0].per_class.is_empty() && cells[0].nds == Some(0.3));
     }
 }

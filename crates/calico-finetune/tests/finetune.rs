@@ -7,9 +7,10 @@ use std::sync::OnceLock;
 use calico_data::SceneDataset;
 use calico_finetune::{
     CAMERA_PREFIX, Error, FinetuneConfig, FinetuneData, FinetunedModel, LIDAR_PREFIX, Network, Preset,
-    RunOptions, Silent, Task, build_batch, load_init, logged_losses, schedule_steps,
+    RunOptions, Silent, Task, build_batch, class_index, load_init, logged_losses, schedule_steps,
 };
 use calico_models::config::Modality;
+use calico_models::heads::Detection;
 use calico_models::lidar::LidarEncoder;
 use calico_models::model::seeded_var_builder;
 use calico_pretrain::PretrainConfig;
@@ -310,6 +311,48 @@ fn a_tiny_finetune_lowers_its_loss_and_writes_a_valid_submission() {
     )
     .unwrap();
     assert_eq!(by_file.nds, report.nds);
+    // The labels themselves, as detections, score AP 1 with no translation, scale or orientation error: the
+    // samples' LiDAR-frame boxes, the submission's global frame and the evaluation's ground truth agree.
+    let perfect: Vec<Vec<Detection>> = samples
+        .iter()
+        .map(|s| {
+            s.annotations
+                .iter()
+                .filter(|a| a.num_lidar_pts > 0)
+                .filter_map(|a| {
+                    Some(Detection {
+                        bbox: a.box_in_lidar,
+                        label: class_index(&a.label)?,
+                        score: 1.0,
+                    })
+                })
+                .collect()
+        })
+        .collect();
+    let best = model
+        .evaluate(&model.submission(&samples, &perfect).unwrap())
+        .unwrap();
+    let with_gt: Vec<&str> = best
+        .per_class
+        .0
+        .iter()
+        .filter(|(_, c)| c.ap > 0.0)
+        .map(|(k, _)| k.as_str())
+        .collect();
+    assert!(with_gt.contains(&"car"), "{with_gt:?}");
+    for (class, c) in &best.per_class.0 {
+        if c.ap == 0.0 {
+            continue;
+        }
+        assert!(c.ap > 0.999, "{class}: AP {}", c.ap);
+        // ATE, ASE, AOE (NaN where the class has none: cones have no orientation).
+        for (name, e) in ["ATE", "ASE", "AOE"].iter().zip(&c.tp_errors.0[..3]) {
+            assert!(e.is_nan() || *e < 1e-4, "{class} {name} {e}");
+        }
+    }
+    let car = &best.per_class.0[0];
+    assert_eq!(car.0, "car");
+    assert!(car.1.tp_errors.0[2] < 1e-4, "car AOE {}", car.1.tp_errors.0[2]);
 }
 
 #[test]
