@@ -86,8 +86,11 @@ pub use error::{Error, Result};
 pub use model::{CAMERA_PREFIX, InitReport, LIDAR_PREFIX, LoadedPart, Network, load_init, stage_checkpoint};
 pub use predict::{
     ClassIou, EvalOutcome, FinetunedModel, MAP_CLASS_NAMES, SegmentationReport, default_attribute,
+    label_detections,
 };
-pub use table_report::{Aggregate, CellResult, aggregate, markdown, mean_std, read_cells, write_reports};
+pub use table_report::{
+    Aggregate, CellResult, ClassValue, aggregate, markdown, mean_std, read_cells, write_reports,
+};
 pub use train::{
     FinetuneSummary, Observer, RunOptions, Silent, StepRecord, logged_losses, read_summary, resume, run,
 };

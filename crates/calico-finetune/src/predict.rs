@@ -342,6 +342,28 @@ impl EvalOutcome {
     }
 }
 
+/// The samples' own labels as score-1 detections (the boxes with at least one LiDAR point, of the classes the
+/// head predicts): an oracle for the path from LiDAR-frame boxes to a submission and its metrics, which must
+/// score AP 1 with no translation, scale or orientation error.
+pub fn label_detections(samples: &[Sample]) -> Vec<Vec<Detection>> {
+    samples
+        .iter()
+        .map(|s| {
+            s.annotations
+                .iter()
+                .filter(|a| a.num_lidar_pts > 0)
+                .filter_map(|a| {
+                    Some(Detection {
+                        bbox: a.box_in_lidar,
+                        label: crate::data::class_index(&a.label)?,
+                        score: 1.0,
+                    })
+                })
+                .collect()
+        })
+        .collect()
+}
+
 /// The nuScenes attribute of a detection (mmdet3d's rule: moving above 0.2 m/s, else the class default).
 pub fn default_attribute(class: DetectionClass, speed_mps: f64) -> &'static str {
     use DetectionClass as C;

@@ -7,10 +7,9 @@ use std::sync::OnceLock;
 use calico_data::SceneDataset;
 use calico_finetune::{
     CAMERA_PREFIX, Error, FinetuneConfig, FinetuneData, FinetunedModel, LIDAR_PREFIX, Network, Preset,
-    RunOptions, Silent, Task, build_batch, class_index, load_init, logged_losses, schedule_steps,
+    RunOptions, Silent, Task, build_batch, label_detections, load_init, logged_losses, schedule_steps,
 };
 use calico_models::config::Modality;
-use calico_models::heads::Detection;
 use calico_models::lidar::LidarEncoder;
 use calico_models::model::seeded_var_builder;
 use calico_pretrain::PretrainConfig;
@@ -313,22 +312,7 @@ fn a_tiny_finetune_lowers_its_loss_and_writes_a_valid_submission() {
     assert_eq!(by_file.nds, report.nds);
     // The labels themselves, as detections, score AP 1 with no translation, scale or orientation error: the
     // samples' LiDAR-frame boxes, the submission's global frame and the evaluation's ground truth agree.
-    let perfect: Vec<Vec<Detection>> = samples
-        .iter()
-        .map(|s| {
-            s.annotations
-                .iter()
-                .filter(|a| a.num_lidar_pts > 0)
-                .filter_map(|a| {
-                    Some(Detection {
-                        bbox: a.box_in_lidar,
-                        label: class_index(&a.label)?,
-                        score: 1.0,
-                    })
-                })
-                .collect()
-        })
-        .collect();
+    let perfect = label_detections(&samples);
     let best = model
         .evaluate(&model.submission(&samples, &perfect).unwrap())
         .unwrap();

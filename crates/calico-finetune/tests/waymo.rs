@@ -8,11 +8,10 @@ use std::sync::OnceLock;
 use calico_data::{ClassLabel, DatasetKind, SceneDataset, WaymoClass};
 use calico_finetune::{
     Error, FinetuneConfig, FinetuneData, FinetunedModel, LIDAR_PREFIX, Network, Preset, RunOptions, Silent,
-    Task, WAYMO_CLASSES, WaymoResults, build_batch, class_index, head_num_classes, load_init, logged_losses,
-    schedule_steps,
+    Task, WAYMO_CLASSES, WaymoResults, build_batch, class_index, head_num_classes, label_detections,
+    load_init, logged_losses, schedule_steps,
 };
 use calico_models::config::Modality;
-use calico_models::heads::Detection;
 use calico_models::lidar::LidarEncoder;
 use calico_models::model::seeded_var_builder;
 use calico_pretrain::PretrainConfig;
@@ -237,22 +236,7 @@ fn a_few_steps_write_the_waymo_metrics() {
     assert_eq!(model.evaluate_waymo(&preds).unwrap(), report);
     // The labels themselves, as detections, score AP = APH = 1: sample boxes, frame keys and the metrics'
     // ground truth agree (the sample's LiDAR frame is the vehicle frame).
-    let perfect: Vec<Vec<Detection>> = samples
-        .iter()
-        .map(|s| {
-            s.annotations
-                .iter()
-                .filter(|a| a.num_lidar_pts > 0)
-                .filter_map(|a| {
-                    Some(Detection {
-                        bbox: a.box_in_lidar,
-                        label: class_index(&a.label)?,
-                        score: 1.0,
-                    })
-                })
-                .collect()
-        })
-        .collect();
+    let perfect = label_detections(&samples);
     let best = model
         .evaluate_waymo(&model.waymo_predictions(&samples, &perfect).unwrap())
         .unwrap();
