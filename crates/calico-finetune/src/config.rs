@@ -210,23 +210,22 @@ pub struct FinetuneConfig {
     pub eval: EvalConfig,
 }
 
-/// The detection head of the tiny preset: CenterPoint. On the table's world (all 80 training keyframes, 300
-/// steps, LiDAR-only, random init) it reaches NDS 7.4 / mAP 2.9 (car AP 14.8) where the tiny TransFusion reaches
-/// NDS 1.6 / mAP 1.2 (car AP 0); TransFusion's set prediction needs 1000+ steps (README, `cargo xtask finetune`).
-/// The paper's PointPillars tables most likely use CenterPoint too (spec §2). `--head transfusion` switches.
+/// The detection head of the tiny preset: CenterPoint. The dense head learns in a fraction of the steps the
+/// tiny TransFusion's set prediction needs (measured in `docs/results/centerpoint-vs-transfusion.md`). The paper's PointPillars tables most likely use CenterPoint
+/// too (spec §2). `--head transfusion` switches.
 pub const TINY_DETECTION_HEAD: DetectionHeadKind = DetectionHeadKind::CenterPoint;
 
-/// How the tiny preset's fusion fuser starts: [`FuserInit::PassThrough`], the identity on the LiDAR map. On the
-/// long 5 % detection table (README; 3 seeds) it lifts CALICO from NDS / mAP 10.6 / 7.3 with BEVFusion's random
-/// fuser to 11.8 / 8.2, level with the LiDAR-only PRC detector (11.8 / 8.7); the nuscenes preset keeps
-/// BEVFusion's random init (not measured there; `--set model.fuser.init=pass-through`).
+/// How the tiny preset's fusion fuser starts: [`FuserInit::PassThrough`], the identity on the LiDAR map, so a
+/// fine-tune starts from what the pre-trained LiDAR encoder learnt (against BEVFusion's random fuser:
+/// `docs/results/label-efficiency-long-100-scenes.md`, "The fusion penalty, and the pass-through fuser"); the
+/// nuscenes preset keeps BEVFusion's random init (not measured there; `--set model.fuser.init=pass-through`).
 pub const TINY_FUSER_INIT: FuserInit = FuserInit::PassThrough;
 
 /// The tiny model of `task` and `modality`: calico-models' tiny encoders (LiDAR 96 ch @ 128x128, 0.8 m;
 /// camera 16 ch on the same grid), for fusion its tiny ConvFuser 16 + 96 -> 64 started as
 /// [`TINY_FUSER_INIT`] (a fuser that keeps the LiDAR width, 16 + 96 -> 96 like BEVFusion's 256 -> 256, was
-/// measured no better: README), the tiny decoder, and a [`TINY_DETECTION_HEAD`] head or a 100x100 @ 1 m map
-/// head.
+/// measured no better: `docs/results/label-efficiency-long-100-scenes.md`), the tiny decoder, and a
+/// [`TINY_DETECTION_HEAD`] head or a 100x100 @ 1 m map head.
 pub fn tiny_model(task: Task, modality: Modality) -> Result<BevFusionConfig> {
     let mut cfg = match modality {
         Modality::Lidar => BevFusionConfig::tiny_lidar(NUSCENES_CLASSES.len()),

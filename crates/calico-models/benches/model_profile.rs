@@ -12,7 +12,8 @@
 //! Threads: `RAYON_NUM_THREADS` (our kernels and the GEMMs). Unless `CANDLE_NUM_THREADS` is set, the
 //! bench sets it to 1 before any tensor op: candle 0.11 runs its element-wise ops on a second,
 //! spin-waiting worker pool of `CANDLE_NUM_THREADS` threads, which on a loaded two-core machine
-//! competes with the rayon threads (measured: tiny full step 2.6 s -> 1.8 s at 2 threads).
+//! competes with the rayon threads (measured: `docs/results/speed-models-vs-pytorch.md`, "Where the time went",
+//! item 4).
 
 mod common;
 

@@ -392,7 +392,7 @@ impl PretrainConfig {
     /// encoders of calico-models (LiDAR 96 ch @ 128x128, 0.8 m; camera ResNet-10 + LSS 16 ch on the same
     /// 128x128 grid, no BEV downsample, so a fusion fine-tune loads it; 176x64 images), N = M = 256, AdamW lr
     /// 1e-3 with an 8-step warm-up, batch 2, 6 epochs per stage, precise BN on 8 batches after each stage
-    /// (the default run on the 24-keyframe world takes a few minutes on 2 cores; measured in the README).
+    /// (the default run on the 24-keyframe world: `docs/results/speed-commands.md`).
     pub fn tiny() -> Self {
         let stage = StageConfig {
             epochs: 6,

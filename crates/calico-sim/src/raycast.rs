@@ -2,7 +2,7 @@
 //!
 //! A scene at one instant is the ground (z = 0, classified by the road grid) and up to three layers: the
 //! location's static scenery, the scene's stationary objects and the moving objects at that instant. Each
-//! layer is one `Compound` (a BVH over its parts), which is about ten times faster than casting against the
+//! layer is one `Compound` (a BVH over its parts), so a ray walks the BVH instead of being cast against the
 //! parts one by one.
 
 use parry3d::math::{Pose, Vec3};

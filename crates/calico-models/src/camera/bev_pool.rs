@@ -186,8 +186,8 @@ pub fn frustum_indices(
 
 /// Sums the rows of `features` into their voxels.
 ///
-/// Channel-last on purpose: candle's `index_add` along dim 0 adds contiguous rows, about an order
-/// of magnitude faster per element than along dim 1 of a channel-first matrix.
+/// Channel-last on purpose: candle's `index_add` along dim 0 adds contiguous rows, faster per element
+/// than along dim 1 of a channel-first matrix.
 ///
 /// # Shapes
 /// `features: (points, c)`, `voxel: (points,)` u32 with values `<= n_voxels` -> `(n_voxels, c)`
