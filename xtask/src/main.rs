@@ -55,7 +55,8 @@ fn main() -> anyhow::Result<()> {
     if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
         // candle 0.11 runs element-wise ops on its own spin-waiting thread pool, which competes with rayon
         // (our conv/BN/GEMM kernels) for the cores: one thread there made the tiny full-model training step
-        // 2.6 s -> 1.8 s on 2 cores (crates/calico-models/benches/README.md). A user's value wins.
+        // faster on 2 cores (docs/results/speed-models-vs-pytorch.md, "Where the time went", item 4). A user's
+        // value wins.
         // SAFETY: first statement of `main`, before this process starts any other thread.
         unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
     }

@@ -177,7 +177,8 @@ pub struct TableWorld {
 
 /// The encoder geometry of the table (pre-training and fine-tuning alike): the tiny encoders on a 64 x 64 grid
 /// of 1.6 m cells over ±51.2 m (a quarter of the tiny preset's cells, so the whole table fits in about an
-/// hour on two cores), the camera BEV on the LiDAR grid (no BEV downsample) as a fusion model needs.
+/// hour on two cores: `docs/results/label-efficiency-default-table.md`), the camera BEV on the LiDAR grid (no
+/// BEV downsample) as a fusion model needs.
 pub const TABLE_GEOMETRY: [&str; 5] = [
     "lidar.voxelize.pillar_m=1.6",
     "lidar.voxelize.max_pillars=4096",
@@ -242,7 +243,8 @@ impl TableConfig {
         cells_of(self) == cells_of(other)
     }
 
-    /// The full table of `cargo xtask table`, sized to take about an hour on two cores (see the README):
+    /// The full table of `cargo xtask table`, sized to take about an hour on two cores
+    /// (`docs/results/label-efficiency-default-table.md`):
     /// 21 + 5 scenes of 4 keyframes, 5 / 10 / 20 % labels (1 / 2 / 4 scenes), 3 seeds, 200 + 150
     /// pre-training steps per method (precise BN at the end of each stage), 40 fine-tune steps per cell at
     /// lr 5e-3 with precise BN on 16 batches before the evaluation.
