@@ -1,5 +1,6 @@
 //! Workspace-level tests for calico.
 //!
 //! This package holds no library code: its test targets check the whole tree (`tidy.rs`: every source file
-//! documents itself, stays under the size limit, and CI runs the README's test command) and run the `xtask`
-//! commands end to end on the built-in synthetic world.
+//! documents itself, stays under the size limit, cites only documents the repository holds, and CI runs the
+//! README's test command; `deps.rs`: the manifests follow `docs/architecture.md`'s dependency direction). The
+//! `xtask` commands are run end to end through the binary by `xtask/tests/end_to_end.rs`.

@@ -5,7 +5,6 @@
 //! atomically (and with `--core-out`, one byte per point, 1 for core points). Stdout: one JSON line `{"points": n, "clusters": k, "noise": m, "dbscan_ms": t}` where
 //! `dbscan_ms` is the clustering time alone (the median over `--repeat` runs; no file input or output).
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -92,10 +91,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     times_ms.sort_by(f64::total_cmp);
     let median_ms = times_ms[times_ms.len() / 2];
     let bytes: Vec<u8> = out.labels.iter().flat_map(|l| l.to_le_bytes()).collect();
-    write_atomic(&args.out, &bytes)?;
+    calico_io::write_atomic(&args.out, &bytes)?;
     if let Some(path) = &args.core_out {
         let core: Vec<u8> = out.core.iter().map(|&c| c as u8).collect();
-        write_atomic(path, &core)?;
+        calico_io::write_atomic(path, &core)?;
     }
     println!(
         "{{\"points\": {}, \"clusters\": {}, \"noise\": {}, \"dbscan_ms\": {:.3}}}",
@@ -121,25 +120,4 @@ pub(crate) fn read_f32_file(path: &Path) -> anyhow::Result<Vec<f32>> {
         .chunks_exact(4)
         .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
         .collect())
-}
-
-/// Writes `bytes` to `path` atomically: a temporary file in the same folder, then a rename.
-pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    let name = path
-        .file_name()
-        .with_context(|| format!("{} has no file name", path.display()))?;
-    let tmp = dir.join(format!(".{}.tmp{}", name.to_string_lossy(), std::process::id()));
-    let mut f = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-    f.write_all(bytes)
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    f.sync_all()
-        .with_context(|| format!("syncing {}", tmp.display()))?;
-    drop(f);
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
-    Ok(())
 }

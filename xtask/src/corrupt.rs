@@ -11,6 +11,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use calico_robust::{CorruptConfig, Corruption};
+use calico_train::RunConfig;
 
 /// Arguments of `cargo xtask corrupt`.
 #[derive(Debug, clap::Args)]

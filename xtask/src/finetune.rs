@@ -21,16 +21,13 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
-use calico_finetune::{
-    EvalOutcome, FinetuneConfig, FinetuneSummary, Observer, Preset, RunOptions, StepRecord, Task,
-};
+use calico_finetune::{EvalOutcome, Evaluation, FinetuneConfig, FinetuneSummary, Preset, Task};
 use calico_models::config::{DetectionHeadKind, Modality};
-use indicatif::{ProgressBar, ProgressStyle};
+use calico_train::{RunConfig, RunOptions};
 
 use crate::info::DatasetKind;
-
-/// Scenes of the built-in synthetic world (as `cargo xtask pretrain` writes it).
-const SYNTHETIC_SCENES: usize = 6;
+use crate::pretrain::{SYNTHETIC_SCENES, builtin_world};
+use crate::progress::Bars;
 
 /// Segments of the built-in synthetic Waymo world (4 in `training/`, 2 in `validation/`).
 const SYNTHETIC_WAYMO_SEGMENTS: usize = 6;
@@ -112,7 +109,7 @@ fn parse_head(s: &str) -> Result<DetectionHeadKind, String> {
 }
 
 fn parse_preset(s: &str) -> Result<Preset, String> {
-    s.parse().map_err(|e: calico_finetune::Error| e.to_string())
+    s.parse().map_err(|e: calico_train::Error| e.to_string())
 }
 
 impl Args {
@@ -187,14 +184,15 @@ fn absolute(root: &Path, p: &Path) -> PathBuf {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let root = crate::util::project_root();
     let t0 = Instant::now();
-    let mut bar = Bar::default();
+    let mut bar = Bars::default();
+    let evaluation = if args.skip_eval {
+        Evaluation::Skip
+    } else {
+        Evaluation::Run
+    };
     let summary = if let Some(run_dir) = &args.resume {
         println!("resuming {}", run_dir.display());
-        let options = RunOptions {
-            skip_eval: args.skip_eval,
-            ..Default::default()
-        };
-        calico_finetune::resume(run_dir, &options, &mut bar)
+        calico_finetune::resume(run_dir, &RunOptions::default(), evaluation, &mut bar)
             .with_context(|| format!("resuming {}", run_dir.display()))?
     } else {
         let cfg = args.config(&root)?;
@@ -205,18 +203,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let synthetic = root.join("data").join("synthetic");
         let waymo_synthetic = root.join(calico_finetune::SYNTHETIC_WAYMO_ROOT);
         if cfg.data.format == calico_data::DatasetKind::Waymo && cfg.data.root == waymo_synthetic {
-            let wrote = calico_finetune::ensure_synthetic_waymo(
-                &waymo_synthetic,
-                SYNTHETIC_WAYMO_SEGMENTS,
-                0,
-                &|_| {},
-            )
-            .with_context(|| {
-                format!(
-                    "writing the synthetic Waymo world to {}",
-                    waymo_synthetic.display()
-                )
-            })?;
+            let mut sim = builtin_world(&cfg.data.version);
+            sim.scenes = SYNTHETIC_WAYMO_SEGMENTS;
+            let wrote =
+                calico_sim::ensure_world(&sim, &waymo_synthetic, calico_data::DatasetKind::Waymo, &|_| {})
+                    .with_context(|| {
+                        format!(
+                            "writing the synthetic Waymo world to {}",
+                            waymo_synthetic.display()
+                        )
+                    })?;
             if wrote {
                 println!(
                     "wrote the synthetic Waymo world ({SYNTHETIC_WAYMO_SEGMENTS} segments: training/, \
@@ -226,14 +222,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
         }
         if cfg.data.root == synthetic && cfg.data.format == calico_data::DatasetKind::NuScenes {
-            let wrote = calico_pretrain::ensure_synthetic_world(
-                &synthetic,
-                &cfg.data.version,
-                SYNTHETIC_SCENES,
-                0,
-                &|_| {},
-            )
-            .with_context(|| format!("writing the synthetic world to {}", synthetic.display()))?;
+            let sim = builtin_world(&cfg.data.version);
+            let wrote =
+                calico_sim::ensure_world(&sim, &synthetic, calico_data::DatasetKind::NuScenes, &|_| {})
+                    .with_context(|| format!("writing the synthetic world to {}", synthetic.display()))?;
             if wrote {
                 println!(
                     "wrote the synthetic world ({SYNTHETIC_SCENES} scenes) to {}",
@@ -256,11 +248,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             cfg.seed,
             calico_pretrain::compute_threads()
         );
-        let options = RunOptions {
-            skip_eval: args.skip_eval,
-            ..Default::default()
-        };
-        calico_finetune::run(&cfg, &run_dir, &options, &mut bar)
+        calico_finetune::run(&cfg, &run_dir, &RunOptions::default(), evaluation, &mut bar)
             .with_context(|| format!("fine-tuning into {}", run_dir.display()))?
     };
     bar.finish();
@@ -338,54 +326,6 @@ fn report(s: &FinetuneSummary, wall_s: f64) {
     }
     println!("loss: {}", s.run_dir.join("loss.png").display());
     println!("done in {wall_s:.1} s ({} labelled keyframes)", s.keyframes);
-}
-
-/// A progress bar with loss, learning rate and frames/s.
-#[derive(Default)]
-pub struct Bar {
-    bar: Option<ProgressBar>,
-}
-
-impl Bar {
-    /// Ends the bar.
-    pub fn finish(&mut self) {
-        if let Some(b) = self.bar.take() {
-            b.finish_and_clear();
-        }
-    }
-}
-
-impl Observer for Bar {
-    fn started(&mut self, start_step: u64, total_steps: u64) {
-        self.finish();
-        let bar = ProgressBar::new(total_steps);
-        bar.set_style(
-            ProgressStyle::with_template(
-                "{prefix:>9} {bar:30} {pos}/{len} [{elapsed_precise} < {eta}] {msg}",
-            )
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-        );
-        bar.set_prefix("finetune");
-        bar.set_position(start_step);
-        self.bar = Some(bar);
-    }
-
-    fn step(&mut self, r: &StepRecord) {
-        if let Some(b) = &self.bar {
-            b.set_position(r.step);
-            b.set_message(format!(
-                "loss {:.4}  lr {:.2e}  {:.2} frames/s",
-                r.loss, r.lr, r.frames_per_s
-            ));
-        }
-    }
-
-    fn message(&mut self, text: &str) {
-        match &self.bar {
-            Some(b) => b.println(text),
-            None => println!("{text}"),
-        }
-    }
 }
 
 #[cfg(test)]

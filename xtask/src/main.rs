@@ -13,6 +13,7 @@ mod finetune;
 mod info;
 mod pool;
 mod pretrain;
+mod progress;
 mod synth;
 mod table;
 mod util;

@@ -18,16 +18,16 @@ use std::path::{Path, PathBuf};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, bail};
-use calico_pretrain::{
-    DeviceSpec, Method, Observer, Preset, PretrainConfig, RunOptions, RunSummary, Stage, StageSummary,
-    StepRecord,
-};
+use calico_pretrain::{DeviceSpec, Method, Preset, PretrainConfig, RunSummary};
+use calico_train::{RunConfig, RunOptions};
 use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::progress::Bars;
 
 use crate::info::DatasetKind;
 
 /// Scenes of the built-in synthetic world (4 keyframes each).
-const SYNTHETIC_SCENES: usize = 6;
+pub const SYNTHETIC_SCENES: usize = 6;
 
 /// Arguments of `cargo xtask pretrain`.
 #[derive(Debug, clap::Args)]
@@ -85,7 +85,7 @@ pub struct Args {
 }
 
 fn parse_preset(s: &str) -> Result<Preset, String> {
-    s.parse().map_err(|e: calico_pretrain::Error| e.to_string())
+    s.parse().map_err(|e: calico_train::Error| e.to_string())
 }
 
 fn parse_method(s: &str) -> Result<Method, String> {
@@ -93,7 +93,7 @@ fn parse_method(s: &str) -> Result<Method, String> {
 }
 
 fn parse_device(s: &str) -> Result<DeviceSpec, String> {
-    s.parse().map_err(|e: calico_pretrain::Error| e.to_string())
+    s.parse().map_err(|e: calico_train::Error| e.to_string())
 }
 
 impl Args {
@@ -216,17 +216,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 }
 
 fn write_world(cfg: &PretrainConfig, root: &Path) -> anyhow::Result<()> {
-    let work = calico_pretrain::synthetic_world_work(SYNTHETIC_SCENES);
-    let bar = ProgressBar::new(work);
+    let sim = builtin_world(&cfg.data.version);
+    let bar = ProgressBar::new(calico_sim::work_units(&sim));
     bar.set_style(
         ProgressStyle::with_template("world {bar:40} {pos}/{len} sweeps+frames [{elapsed_precise} < {eta}]")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     let t = Instant::now();
-    let wrote = calico_pretrain::ensure_synthetic_world(root, &cfg.data.version, SYNTHETIC_SCENES, 0, &|n| {
-        bar.inc(n)
-    })
-    .with_context(|| format!("writing the synthetic world to {}", root.display()))?;
+    let wrote = calico_sim::ensure_world(&sim, root, calico_data::DatasetKind::NuScenes, &|n| bar.inc(n))
+        .with_context(|| format!("writing the synthetic world to {}", root.display()))?;
     bar.finish_and_clear();
     if wrote {
         println!(
@@ -240,6 +238,16 @@ fn write_world(cfg: &PretrainConfig, root: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The built-in synthetic world (`data/synthetic`): the simulator's tiny preset with
+/// [`SYNTHETIC_SCENES`] scenes, seed 0, written under `version`.
+pub fn builtin_world(version: &str) -> calico_sim::SimConfig {
+    let mut sim = calico_sim::SimConfig::tiny();
+    sim.scenes = SYNTHETIC_SCENES;
+    sim.seed = 0;
+    sim.version = version.to_string();
+    sim
+}
+
 fn report(summary: &RunSummary, wall_s: f64) {
     println!(
         "{:<14} {:>11} {:>9} {:>10} {:>11} {:>11}",
@@ -249,7 +257,7 @@ fn report(summary: &RunSummary, wall_s: f64) {
     for s in &summary.stages {
         println!(
             "{:<14} {:>5}/{:<5} {:>9.1} {:>10.2} {:>11} {:>11}",
-            s.stage,
+            s.name,
             s.end_step,
             s.total_steps,
             s.wall_s,
@@ -265,7 +273,7 @@ fn report(summary: &RunSummary, wall_s: f64) {
         );
     }
     for s in &summary.stages {
-        println!("{} checkpoint: {}", s.stage, s.checkpoint.display());
+        println!("{} checkpoint: {}", s.name, s.checkpoint.display());
     }
     println!("losses: {}", summary.run_dir.join("losses.png").display());
     if summary.stopped {
@@ -275,55 +283,4 @@ fn report(summary: &RunSummary, wall_s: f64) {
         );
     }
     println!("done in {wall_s:.1} s ({} keyframes)", summary.keyframes);
-}
-
-/// Progress bars: one per stage, with loss, learning rate and frames/s.
-#[derive(Default)]
-struct Bars {
-    bar: Option<ProgressBar>,
-}
-
-impl Bars {
-    fn finish(&mut self) {
-        if let Some(b) = self.bar.take() {
-            b.finish();
-        }
-    }
-}
-
-impl Observer for Bars {
-    fn stage_started(&mut self, stage: Stage, start_step: u64, total_steps: u64) {
-        self.finish();
-        let bar = ProgressBar::new(total_steps);
-        bar.set_style(
-            ProgressStyle::with_template(
-                "{prefix:>12} {bar:30} {pos}/{len} [{elapsed_precise} < {eta}] {msg}",
-            )
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-        );
-        bar.set_prefix(stage.name());
-        bar.set_position(start_step);
-        self.bar = Some(bar);
-    }
-
-    fn step(&mut self, r: &StepRecord) {
-        if let Some(b) = &self.bar {
-            b.set_position(r.step);
-            b.set_message(format!(
-                "loss {:.4}  lr {:.2e}  {:.2} frames/s",
-                r.loss, r.lr, r.frames_per_s
-            ));
-        }
-    }
-
-    fn stage_finished(&mut self, _summary: &StageSummary) {
-        self.finish();
-    }
-
-    fn message(&mut self, text: &str) {
-        match &self.bar {
-            Some(b) => b.println(text),
-            None => println!("{text}"),
-        }
-    }
 }

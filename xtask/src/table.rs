@@ -12,9 +12,9 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
-use calico_finetune::table::{Row, TableConfig, TableObserver, run_table};
-use calico_finetune::{Observer, StepRecord};
 use calico_models::config::DetectionHeadKind;
+use calico_study::{Row, TableConfig, TableObserver, run_table};
+use calico_train::{Observer, RunConfig, StepRecord};
 
 /// Arguments of `cargo xtask table`.
 #[derive(Debug, clap::Args)]
@@ -82,8 +82,8 @@ struct Log {
     t0: Instant,
 }
 
-impl Observer for Log {
-    fn step(&mut self, r: &StepRecord) {
+impl Observer<()> for Log {
+    fn step(&mut self, r: &StepRecord<()>) {
         if r.step == 1 || r.step.is_multiple_of(10) || r.step == r.total_steps {
             println!(
                 "    step {:>3}/{} loss {:.4} lr {:.2e} {:.2} frames/s",
@@ -98,7 +98,7 @@ impl Observer for Log {
 }
 
 impl TableObserver for Log {
-    fn phase(&mut self, text: &str) {
+    fn section(&mut self, text: &str) {
         println!("[{:>7.1} s] {text}", self.t0.elapsed().as_secs_f64());
     }
 }
@@ -158,7 +158,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.robustness {
         println!(
             "{}",
-            calico_robust::table::run_comparison(&cfg, &out, &mut Log { t0: Instant::now() })?
+            calico_study::robustness::run_comparison(&cfg, &out, &mut Log { t0: Instant::now() })?
         );
         return Ok(());
     }

@@ -52,6 +52,7 @@ pub mod boxes;
 pub mod detection;
 mod error;
 pub mod numeric;
+pub mod regions;
 pub mod report;
 pub mod segmentation;
 pub mod submission;

@@ -15,8 +15,8 @@ use calico_models::config::{BevFusionConfig, DetectionHead, DetectionHeadKind, M
 use calico_models::fuser::FuserInit;
 use calico_models::heads::SegmentationHeadConfig;
 use calico_models::lidar::OutGrid;
-use calico_pretrain::DeviceSpec;
 use calico_train::{AdamWConfig, CosineSchedule};
+use calico_train::{DeviceSpec, Preset};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
@@ -73,28 +73,6 @@ pub fn parse_modality(s: &str) -> Result<Modality> {
         _ => Err(Error::InvalidArgument(format!(
             "unknown modality `{s}` (expected lidar, camera or fusion)"
         ))),
-    }
-}
-
-/// The named presets.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub enum Preset {
-    /// CPU-sized, on the built-in synthetic world.
-    Tiny,
-    /// BEVFusion's fine-tune setup on nuScenes (spec §2.5).
-    Nuscenes,
-}
-
-impl FromStr for Preset {
-    type Err = Error;
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "tiny" => Ok(Preset::Tiny),
-            "nuscenes" => Ok(Preset::Nuscenes),
-            _ => Err(Error::InvalidArgument(format!(
-                "unknown preset `{s}` (expected tiny or nuscenes)"
-            ))),
-        }
     }
 }
 
@@ -611,31 +589,13 @@ impl FinetuneConfig {
     pub fn eval_root(&self) -> &Path {
         self.data.eval_root.as_deref().unwrap_or(&self.data.root)
     }
+}
 
-    /// Parses a TOML document (`origin` names it in errors); unknown keys are refused.
-    pub fn from_toml_str(text: &str, origin: &Path) -> Result<Self> {
-        calico_train::config::from_toml_str(text, origin, Self::validate)
-    }
-
-    /// Reads a TOML file.
-    pub fn load(path: &Path) -> Result<Self> {
-        calico_train::config::load(path, Self::validate)
-    }
-
-    /// The config as a TOML document.
-    pub fn to_toml(&self) -> Result<String> {
-        Ok(calico_train::config::to_toml(self)?)
-    }
-
-    /// Applies `key=value` overrides with dotted keys (`train.epochs=3`, `data.root="/data/nuscenes"`,
-    /// `fraction=0.05`). Values are TOML; a value that does not parse as TOML is taken as a string. The result
-    /// is re-checked strictly, so an unknown key fails.
-    pub fn with_overrides<S: AsRef<str>>(&self, overrides: &[S]) -> Result<Self> {
-        calico_train::config::with_overrides(self, overrides, Self::validate)
-    }
+impl calico_train::RunConfig for FinetuneConfig {
+    type Error = Error;
 
     /// Checks the ranges the sub-configs do not check themselves.
-    pub fn validate(&self) -> Result<()> {
+    fn validate(&self) -> Result<()> {
         let bad = |what: &str| Err(Error::InvalidArgument(what.to_string()));
         if !(self.fraction > 0.0 && self.fraction <= 1.0) {
             return bad("fraction must be in (0, 1]");

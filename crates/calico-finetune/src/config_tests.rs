@@ -1,6 +1,7 @@
 //! Unit tests of `config.rs` (kept apart to hold that file under the size limit).
 
 use super::*;
+use calico_train::RunConfig as _;
 
 #[test]
 fn config_round_trips_and_refuses_unknown_keys() {
@@ -135,82 +136,4 @@ fn tiny_fusion_starts_with_the_pass_through_fuser_and_old_configs_stay_random() 
     assert_eq!(back.model.fuser.map(|f| f.init), Some(FuserInit::Random));
     let n = FinetuneConfig::preset(Preset::Nuscenes, Task::Detection, Modality::Fusion).unwrap();
     assert_eq!(n.model.fuser.map(|f| f.init), Some(FuserInit::Random));
-}
-
-#[test]
-fn switching_a_table_cell_to_camera_only_keeps_its_bev_geometry() {
-    use crate::table::{Row, TableConfig};
-    let table = TableConfig::tiny();
-    let out = Path::new("runs/t");
-    for task in [Task::Detection, Task::Segmentation] {
-        let cell = table.finetune_config(out, Row::Calico, task, 0.05, 0).unwrap();
-        let mut cam = cell.clone();
-        cam.set_task_modality(Preset::Tiny, task, Modality::Camera)
-            .unwrap();
-        assert_eq!(cam.modality(), Modality::Camera);
-        assert!(cam.model.lidar.is_none() && cam.model.fuser.is_none());
-        assert_eq!(cam.model.camera, cell.model.camera);
-        assert_eq!(
-            cam.model.heads.map.as_ref().map(|m| &m.output_grid),
-            cell.model.heads.map.as_ref().map(|m| &m.output_grid)
-        );
-        // The table's own camera row is the same model.
-        let row = table.finetune_config(out, Row::RadCamera, task, 0.05, 0).unwrap();
-        assert_eq!(cam.model, row.model);
-        // Back to fusion: the camera stays, the LiDAR encoder (absent in the camera config) is the preset's.
-        let mut back = cam.clone();
-        back.set_task_modality(Preset::Tiny, task, Modality::Fusion)
-            .unwrap();
-        assert_eq!(back.model.camera, cell.model.camera);
-        let preset = FinetuneConfig::preset(Preset::Tiny, task, Modality::Fusion).unwrap();
-        assert_eq!(back.model.lidar, preset.model.lidar);
-        assert_ne!(back.model.lidar, cell.model.lidar);
-    }
-    // A preset is never changed by the config it starts from.
-    let p = FinetuneConfig::preset(Preset::Tiny, Task::Detection, Modality::Camera).unwrap();
-    assert_eq!(p.model, tiny_model(Task::Detection, Modality::Camera).unwrap());
-}
-
-#[test]
-fn a_table_can_change_the_camera_image_size_in_both_stages() {
-    use crate::table::{Row, TableConfig};
-    let mut table = TableConfig::tiny();
-    let out = Path::new("runs/t");
-    table.pretrain_overrides.extend(
-        [
-            "data.image.final_size_wh_px=[352, 128]",
-            "camera.vtransform.image_size_hw_px=[128, 352]",
-            "camera.vtransform.feature_size_hw=[16, 44]",
-        ]
-        .map(String::from),
-    );
-    // Only the pre-training side: the fine-tune images still have the preset's size, a clear error.
-    let err = table
-        .finetune_config(out, Row::Calico, Task::Detection, 0.05, 0)
-        .unwrap_err()
-        .to_string();
-    assert!(
-        err.contains("final_size_wh_px must equal the camera's image size"),
-        "{err}"
-    );
-    table.finetune_overrides.extend(
-        [
-            "data.image_train.final_size_wh_px=[352, 128]",
-            "data.image_test.final_size_wh_px=[352, 128]",
-        ]
-        .map(String::from),
-    );
-    for row in [Row::Calico, Row::RadCamera, Row::RandFusion] {
-        let cell = table.finetune_config(out, row, Task::Detection, 0.05, 0).unwrap();
-        let cam = cell.model.camera.as_ref().unwrap();
-        assert_eq!(cam.vtransform.image_size_hw_px, [128, 352]);
-        assert_eq!(cell.data.image_test.final_size_wh_px, [352, 128]);
-    }
-    // A fine-tune override that breaks the config still fails, at the end.
-    table.finetune_overrides.push("train.batch_size=0".into());
-    assert!(
-        table
-            .finetune_config(out, Row::Calico, Task::Detection, 0.05, 0)
-            .is_err()
-    );
 }

@@ -1,5 +1,5 @@
 //! Fine-tuning pre-trained BEV encoders on a fraction of the labels, for 3-D detection and BEV map
-//! segmentation, with nuScenes or Waymo evaluation and the label-efficiency table.
+//! segmentation, with nuScenes or Waymo evaluation.
 //!
 //! # Overview
 //!
@@ -12,9 +12,9 @@
 //!   `data.format` nuScenes or Waymo through [`calico_data::open_dataset`], Waymo keeping whole segments);
 //!   [`build_batch`] makes the typed [`TrainBatch`] of a step, with BEVFusion's global rotation / scale /
 //!   translation / flip applied to points, boxes, camera geometry and map targets alike.
-//! - [`load_init`] puts a pre-training run's encoders in place (`encoders.lidar.*` from its LiDAR stage,
-//!   `encoders.camera.*` from its camera stage), after checking that the run's encoder configs equal the
-//!   model's; fuser, decoder and heads stay random.
+//! - [`load_init`] puts a pre-training run's encoders in place through the run's `encoders.json`
+//!   ([`calico_train::Exports`]: `encoders.lidar.*` and `encoders.camera.*` with the checkpoint and config of
+//!   each), after checking that each exported config equals the model's; fuser, decoder and heads stay random.
 //! - [`run`] / [`resume`]: the run folder (`config.toml`, `init.json`, `metrics.jsonl`, `loss.png`,
 //!   `checkpoints/{last,final}.safetensors`, `summary.json`, and `run.lock`, held while a process trains
 //!   into it), then the evaluation: `results_nusc.json` in the official submission format and `metrics.json`
@@ -25,10 +25,6 @@
 //!   `metrics.json` with AP / APH at LEVEL_1 and LEVEL_2 from [`calico_eval::waymo`].
 //! - [`FinetunedModel`] opens a run folder for inference: evaluation samples, detections, submission,
 //!   metrics (the API the robustness harness builds on).
-//! - [`table`]: the paper's label-efficiency table in miniature (pre-training every method, fine-tuning every
-//!   row × fraction × seed, mean ± std, Markdown, JSON and PNG), with [`paired`]: the per-seed differences
-//!   between rows that test the paper's claims (CALICO ≥ PRC > Rand. Init.), Student's t and its p-value, in
-//!   the headline metrics and per class.
 //!
 //! A key design decision: a training batch is a pure function of `(seed, epoch, batch index)`, as in
 //! calico-pretrain. The keyframe order of an epoch, every augmentation and every image warp come from ChaCha8
@@ -55,9 +51,9 @@
 //! # Ok::<(), calico_finetune::Error>(())
 //! ```
 //!
-//! Sibling crates: calico-models (the network), calico-pretrain (the runs whose encoders are loaded),
-//! calico-data (reader, splits, map targets), calico-eval (metrics and the submission format), calico-train
-//! (run plumbing), calico-sim (the synthetic world of the table).
+//! Sibling crates: calico-models (the network), calico-images (the camera image path), calico-data (reader,
+//! splits, map targets), calico-eval (metrics and the submission format), calico-train (the run lifecycle and
+//! the exports of pre-training runs); calico-study runs the label-efficiency table over it.
 #![deny(missing_docs)]
 #![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
 
@@ -65,17 +61,16 @@ mod config;
 mod data;
 mod error;
 mod model;
-pub mod paired;
 mod predict;
-pub mod table;
-mod table_report;
 mod train;
 mod waymo;
 
+pub use calico_models::model::{CAMERA_PREFIX, LIDAR_PREFIX};
+pub use calico_train::{Existing, Observer, Preset, RunOptions, Silent};
 pub use config::{
-    EvalConfig, FinetuneConfig, FinetuneDataConfig, Preset, TINY_DETECTION_HEAD, TINY_FUSER_INIT, Task,
-    TrainConfig, WAYMO_Z_RANGE_M, head_num_classes, modality_name, parse_modality, set_detection_head,
-    set_num_classes, set_task_heads, tiny_map_grid, tiny_model,
+    EvalConfig, FinetuneConfig, FinetuneDataConfig, TINY_DETECTION_HEAD, TINY_FUSER_INIT, Task, TrainConfig,
+    WAYMO_Z_RANGE_M, head_num_classes, modality_name, parse_modality, set_detection_head, set_num_classes,
+    set_task_heads, tiny_map_grid, tiny_model,
 };
 pub use data::{
     FinetuneData, ImageBatch, InputBatch, LabelSource, TrainBatch, augmented_points, batch_rng, build_batch,
@@ -83,18 +78,13 @@ pub use data::{
     steps_per_epoch,
 };
 pub use error::{Error, Result};
-pub use model::{CAMERA_PREFIX, InitReport, LIDAR_PREFIX, LoadedPart, Network, load_init, stage_checkpoint};
+pub use model::{InitReport, LoadedPart, Network, load_init};
 pub use predict::{
     ClassIou, EvalOutcome, FinetunedModel, MAP_CLASS_NAMES, SegmentationReport, default_attribute,
     label_detections,
 };
-pub use table_report::{
-    Aggregate, CellResult, ClassValue, aggregate, markdown, mean_std, read_cells, write_reports,
-};
-pub use train::{
-    FinetuneSummary, Observer, RunOptions, Silent, StepRecord, logged_losses, read_summary, resume, run,
-};
+pub use train::{Evaluation, FinetuneSummary, StepRecord, resume, run};
 pub use waymo::{
-    SYNTHETIC_WAYMO_ROOT, WAYMO_CLASSES, WaymoResultBox, WaymoResults, class_names, ensure_synthetic_waymo,
-    num_classes, waymo_class_index, waymo_prediction,
+    SYNTHETIC_WAYMO_ROOT, WAYMO_CLASSES, WaymoResultBox, WaymoResults, class_names, num_classes,
+    waymo_class_index, waymo_prediction,
 };

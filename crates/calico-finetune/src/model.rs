@@ -3,10 +3,11 @@
 
 use std::path::{Path, PathBuf};
 
+use calico_models::camera::CameraEncoderConfig;
 use calico_models::config::Modality;
-use calico_models::model::{BevFusion, BevFusionInput, BevFusionOutput};
-use calico_pretrain::{PretrainConfig, Stage};
-use calico_train::{LoadedCheckpoint, named_vars};
+use calico_models::lidar::LidarEncoderConfig;
+use calico_models::model::{BevFusion, BevFusionInput, BevFusionOutput, CAMERA_PREFIX, LIDAR_PREFIX};
+use calico_train::{ExportedPart, Exports, LoadedCheckpoint, named_vars};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use serde::Serialize;
@@ -14,11 +15,6 @@ use serde::Serialize;
 use crate::config::FinetuneConfig;
 use crate::data::InputBatch;
 use crate::error::{Error, Result};
-
-/// Prefix of the LiDAR encoder's variables (BEVFusion's checkpoint keys).
-pub const LIDAR_PREFIX: &str = "encoders.lidar.";
-/// Prefix of the camera encoder's variables.
-pub const CAMERA_PREFIX: &str = "encoders.camera.";
 
 /// A model and its variables.
 pub struct Network {
@@ -104,69 +100,58 @@ impl Network {
     }
 }
 
-/// The final checkpoint of `stage` in a pre-training run folder.
-pub fn stage_checkpoint(run: &Path, stage: Stage) -> PathBuf {
-    run.join(stage.name())
-        .join("checkpoints")
-        .join("final.safetensors")
-}
-
-/// Loads the pre-trained encoders of the pre-training run `run` into `net`: `encoders.lidar.*` from the LiDAR
-/// stage's final checkpoint (PRC, PointContrast, PLRC-grid or SimIPU) and `encoders.camera.*` from the camera
-/// stage's (RAD, BEVDistill or SimIPU), for the encoders the model has. The run's `config.toml` must describe
-/// the same encoders as the model; fails when nothing matches.
+/// Loads the pre-trained encoders of the pre-training run `run` into `net`, through the run's `encoders.json`
+/// ([`calico_train::Exports`]): `encoders.lidar.*` and `encoders.camera.*` from the checkpoints that export
+/// them, for the encoders the model has. Each exported part's config must equal the model's; fails when
+/// nothing matches.
 pub fn load_init(net: &Network, cfg: &FinetuneConfig, run: &Path) -> Result<InitReport> {
     let bad = |reason: String| Error::Init {
         path: run.to_path_buf(),
         reason,
     };
-    let pre = PretrainConfig::load(&run.join("config.toml")).map_err(|e| bad(e.to_string()))?;
-    let stages = pre.method.stages();
-    let lidar_stage = stages.iter().copied().find(|s| {
-        matches!(
-            s,
-            Stage::Prc | Stage::PointContrast | Stage::PlrcGrid | Stage::SimIpu
-        )
-    });
-    let camera_stage = stages
-        .iter()
-        .copied()
-        .find(|s| matches!(s, Stage::Rad | Stage::BevDistill | Stage::SimIpu));
-    let mut parts: Vec<(&str, Stage)> = Vec::new();
-    if let (Some(l), Some(stage)) = (&cfg.model.lidar, lidar_stage) {
-        if l != &pre.lidar {
+    let exports = Exports::read(run).map_err(|e| {
+        bad(format!(
+            "{e} (a pre-training run writes it when it ends; `cargo xtask pretrain --resume RUN` writes it for \
+             a run made before it existed)"
+        ))
+    })?;
+    let mut parts: Vec<&ExportedPart> = Vec::new();
+    if let (Some(model), Some(part)) = (&cfg.model.lidar, exports.part(LIDAR_PREFIX)) {
+        let pre: LidarEncoderConfig = part_config(part).map_err(&bad)?;
+        if &pre != model {
             return Err(bad(format!(
-                "its LiDAR encoder config differs from the fine-tune model's (pre-trained {:?} vs model {:?})",
-                pre.lidar, l
+                "its LiDAR encoder config differs from the fine-tune model's (pre-trained {pre:?} vs model \
+                 {model:?})"
             )));
         }
-        parts.push((LIDAR_PREFIX, stage));
+        parts.push(part);
     }
-    if let (Some(c), Some(stage)) = (&cfg.model.camera, camera_stage) {
-        if c != &pre.camera {
+    if let (Some(model), Some(part)) = (&cfg.model.camera, exports.part(CAMERA_PREFIX)) {
+        let pre: CameraEncoderConfig = part_config(part).map_err(&bad)?;
+        if &pre != model {
             return Err(bad(format!(
                 "its camera encoder config differs from the fine-tune model's (a fusion fine-tune needs the \
                  camera BEV on the LiDAR grid: pre-train with --set camera.vtransform.downsample=1); \
                  pre-trained {:?} vs model {:?}",
-                pre.camera.vtransform, c.vtransform
+                pre.vtransform, model.vtransform
             )));
         }
-        parts.push((CAMERA_PREFIX, stage));
+        parts.push(part);
     }
     let vars = named_vars(&net.varmap);
     let mut loaded = Vec::new();
-    for (prefix, stage) in parts {
-        let path = stage_checkpoint(run, stage);
+    for part in parts {
+        let path = run.join(&part.checkpoint);
         if !path.is_file() {
             return Err(bad(format!(
                 "stage {} has no final checkpoint {}",
-                stage.name(),
+                part.phase,
                 path.display()
             )));
         }
         let ckpt = LoadedCheckpoint::read(&path, &net.device)?;
         let (mut tensors, mut elements) = (0, 0);
-        for (name, var) in vars.iter().filter(|(n, _)| n.starts_with(prefix)) {
+        for (name, var) in vars.iter().filter(|(n, _)| n.starts_with(&part.prefix)) {
             let key = format!("model.{name}");
             let t = ckpt
                 .tensor(&key)
@@ -184,8 +169,8 @@ pub fn load_init(net: &Network, cfg: &FinetuneConfig, run: &Path) -> Result<Init
             elements += t.elem_count();
         }
         loaded.push(LoadedPart {
-            prefix: prefix.to_string(),
-            stage: stage.name().to_string(),
+            prefix: part.prefix.clone(),
+            stage: part.phase.clone(),
             checkpoint: path,
             tensors,
             elements,
@@ -196,15 +181,21 @@ pub fn load_init(net: &Network, cfg: &FinetuneConfig, run: &Path) -> Result<Init
         return Err(bad(format!(
             "no tensor of the {:?} model matches the {} run's encoders",
             cfg.modality(),
-            pre.method.name()
+            exports.method
         )));
     }
     Ok(InitReport {
         run: run.to_path_buf(),
-        method: pre.method.name().to_string(),
+        method: exports.method.clone(),
         random_tensors: vars.len() - total,
         loaded,
     })
+}
+
+/// The config of an exported part as the model's config type.
+fn part_config<C: serde::de::DeserializeOwned>(part: &ExportedPart) -> std::result::Result<C, String> {
+    serde_json::from_value(part.config.clone())
+        .map_err(|e| format!("the config of its part `{}` does not read: {e}", part.prefix))
 }
 
 /// The meta block of the submission for a modality.

@@ -1,6 +1,7 @@
 //! A fine-tuned model opened from its run folder: evaluation samples, predictions, the official submission,
 //! and the metrics (nuScenes detection, BEV map segmentation, Waymo detection AP/APH).
 
+use calico_train::RunConfig as _;
 use std::path::{Path, PathBuf};
 
 use calico_data::nuscenes::{MapClass, NuScenes, Split};
@@ -299,7 +300,7 @@ impl FinetunedModel {
             EvalOutcome::Segmentation(r) => serde_json::to_string_pretty(r),
         }
         .map_err(|e| Error::InvalidArgument(e.to_string()))?;
-        calico_train::write_atomic(&run_dir.join("metrics.json"), json.as_bytes())?;
+        calico_io::write_atomic(&run_dir.join("metrics.json"), json.as_bytes())?;
         Ok(outcome)
     }
 }

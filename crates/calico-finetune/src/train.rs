@@ -1,32 +1,32 @@
-//! The fine-tune run: the run folder, prefetching data workers, the optimizer step, metrics, checkpoints with
-//! exact resume, the NaN guard, the loss plot, and the evaluation at the end.
+//! The fine-tune run on calico-train's run lifecycle ([`OpenRun`], [`Phase`]): the pre-trained init, the
+//! optimizer step of the BEVFusion losses, precise BN, and the evaluation at the end.
 
+use calico_train::RunConfig as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use calico_models::model::BevFusionTargets;
 use calico_train::{
-    AdamW, CheckpointMeta, LoadedCheckpoint, RngState, RunDir, StepOutcome, StepPlan, save_checkpoint,
+    AdamW, Feed, LoadedCheckpoint, Observer, OpenRun, Phase, PhaseState, PhaseTag, RngState, RunKind,
+    RunOptions, StepOutcome,
 };
 use candle_core::Tensor;
 use serde::Serialize;
 
 use crate::config::FinetuneConfig;
 use crate::data::{FinetuneData, TrainBatch, batch_rng, build_batch, schedule_steps};
-use crate::error::{Error, Result, io_err};
+use crate::error::{Error, Result};
 use crate::model::{InitReport, Network, load_init};
 use crate::predict::{EvalOutcome, FinetunedModel};
 
-/// What the caller wants besides the config.
-#[derive(Debug, Clone, Default)]
-pub struct RunOptions {
-    /// Continue the run found in the folder instead of refusing an existing folder.
-    pub resume: bool,
-    /// Stop (with a checkpoint, before evaluation) once this many steps are done in total; the schedule still
-    /// spans the whole run, so a later resume continues exactly.
-    pub stop_at_step: Option<u64>,
-    /// Skip the evaluation at the end.
-    pub skip_eval: bool,
+/// Whether a run evaluates its model once training is done.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Evaluation {
+    /// Evaluate and write `metrics.json` (the default).
+    #[default]
+    Run,
+    /// Skip the evaluation.
+    Skip,
 }
 
 /// One line of `metrics.jsonl` (the common fields only).
@@ -63,70 +63,24 @@ pub struct FinetuneSummary {
     pub metrics: Option<EvalOutcome>,
 }
 
-/// Progress reports; `cargo xtask finetune` draws a progress bar from them.
-pub trait Observer {
-    /// Training starts (or resumes) at `start_step` of `total_steps`.
-    fn started(&mut self, _start_step: u64, _total_steps: u64) {}
-    /// One optimizer step finished.
-    fn step(&mut self, _record: &StepRecord) {}
-    /// A line of information.
-    fn message(&mut self, _text: &str) {}
-}
-
-/// An observer that ignores everything.
-#[derive(Debug, Default, Clone, Copy)]
-pub struct Silent;
-
-impl Observer for Silent {}
-
-struct Ctx<'a> {
-    cfg: &'a FinetuneConfig,
-    data: &'a FinetuneData,
-    dir: RunDir,
-    per_epoch: u64,
-    total: u64,
-}
-
-impl Ctx<'_> {
-    fn meta(&self, step: u64, loss: f64) -> CheckpointMeta {
-        let rng = batch_rng(self.cfg.seed, step / self.per_epoch, step % self.per_epoch);
-        CheckpointMeta {
-            step,
-            epoch: step / self.per_epoch,
-            rng: RngState::of(&rng),
-            extra: serde_json::json!({"task": self.cfg.task.name(), "total_steps": self.total, "loss": loss}),
-        }
-    }
-}
-
-/// Starts a new fine-tune of `cfg` in `run_dir` (refused when the folder holds a run unless `options.resume`),
-/// or continues it; evaluates at the end.
+/// Starts a new fine-tune of `cfg` in `run_dir` (refused when the folder holds a run unless
+/// `options.existing` is [`calico_train::Existing::Resume`]), or continues it; evaluates at the end unless
+/// `evaluation` says to skip it.
 pub fn run(
     cfg: &FinetuneConfig,
     run_dir: &Path,
     options: &RunOptions,
-    observer: &mut dyn Observer,
+    evaluation: Evaluation,
+    observer: &mut dyn Observer<()>,
 ) -> Result<FinetuneSummary> {
     cfg.validate()?;
-    let dir = RunDir::create(run_dir)?;
-    let _lock = calico_train::lock_run_folder(run_dir, "fine-tuning")?;
-    let config_path = dir.config_path();
-    if config_path.exists() {
-        if !options.resume {
-            return Err(Error::Run {
-                path: run_dir.to_path_buf(),
-                reason: "already holds a run; resume it or pick a new folder".into(),
-            });
-        }
-        if &FinetuneConfig::load(&config_path)? != cfg {
-            return Err(Error::Run {
-                path: run_dir.to_path_buf(),
-                reason: "config.toml differs from the config to resume with".into(),
-            });
-        }
-    } else {
-        calico_train::write_atomic(&config_path, cfg.to_toml()?.as_bytes())?;
-    }
+    let open = OpenRun::open(
+        run_dir,
+        cfg,
+        RunKind::Finetuning,
+        options.existing,
+        FinetuneConfig::load,
+    )?;
     let data = FinetuneData::open_any(cfg)?;
     let scenes = data.scene_names();
     let unit = match cfg.data.format {
@@ -141,72 +95,81 @@ pub fn run(
         name_list(&scenes, SCENES_SHOWN)
     ));
     let (per_epoch, total) = schedule_steps(cfg, data.len())?;
-    let ctx = Ctx {
-        cfg,
-        data: &data,
-        dir,
-        per_epoch,
-        total,
+    let rng_at = |epoch: u64, index: u64| RngState::of(&batch_rng(cfg.seed, epoch, index));
+    let tag = PhaseTag {
+        key: "task",
+        name: cfg.task.name().to_string(),
     };
-    let (last, fin) = (ctx.dir.checkpoint_path("last"), ctx.dir.checkpoint_path("final"));
+    let phase = Phase::new(run_dir, tag, per_epoch, total, &rng_at)?;
     let net = Network::new(cfg)?;
     let mut opt = AdamW::new(&net.varmap, cfg.train.optim.clone())?;
     for prefix in [crate::LIDAR_PREFIX, crate::CAMERA_PREFIX] {
         opt.set_lr_scale(prefix, cfg.train.encoder_lr_scale)?;
     }
     let mut init = None;
-    let start = if fin.exists() {
-        LoadedCheckpoint::read(&fin, &net.device)?.restore_model(&net.varmap)?;
-        total
-    } else if last.exists() {
-        restore(&ctx, &last, &net, &mut opt)?
-    } else {
-        if let Some(run) = &cfg.init {
-            let report = load_init(&net, cfg, run)?;
-            for p in &report.loaded {
-                observer.message(&format!(
-                    "init: {} tensors ({} values) of {}* from {}",
-                    p.tensors,
-                    p.elements,
-                    p.prefix,
-                    p.checkpoint.display()
-                ));
-            }
-            let json =
-                serde_json::to_string_pretty(&report).map_err(|e| Error::InvalidArgument(e.to_string()))?;
-            calico_train::write_atomic(&run_dir.join("init.json"), json.as_bytes())?;
-            init = Some(report);
+    let start = match phase.state() {
+        PhaseState::Done => {
+            LoadedCheckpoint::read(&phase.final_path(), &net.device)?.restore_model(&net.varmap)?;
+            total
         }
-        0
+        PhaseState::Partial => phase.restore(&net.varmap, &mut opt, &net.device)?,
+        PhaseState::Fresh => {
+            if let Some(pre) = &cfg.init {
+                let report = load_init(&net, cfg, pre)?;
+                for p in &report.loaded {
+                    observer.message(&format!(
+                        "init: {} tensors ({} values) of {}* from {}",
+                        p.tensors,
+                        p.elements,
+                        p.prefix,
+                        p.checkpoint.display()
+                    ));
+                }
+                open.write_json("init.json", &report)?;
+                init = Some(report);
+            }
+            0
+        }
     };
     let stop = options.stop_at_step.map_or(total, |s| s.clamp(start, total));
-    observer.started(start, total);
-    let t0 = Instant::now();
-    if start < stop {
-        train_steps(&ctx, &net, &mut opt, start, stop, observer)?;
-    }
-    let train_wall_s = t0.elapsed().as_secs_f64();
-    plot_loss(&ctx)?;
+    observer.phase_started(cfg.task.name(), start, total);
+    let feed = Feed {
+        workers: cfg.data.workers,
+        prefetch_batches: cfg.data.prefetch_batches,
+        checkpoint_every_steps: cfg.train.checkpoint_every_steps,
+    };
+    let train_wall_s = phase.train(
+        start..stop,
+        feed,
+        &net.varmap,
+        &mut opt,
+        |step| build_batch(&data, cfg, step),
+        |opt, step, batch| train_step(cfg, total, &net, opt, batch, step, options),
+        |rec| observer.step(rec),
+    )?;
+    phase.plot_loss("fine-tuning loss", &format!("{} loss", cfg.task.name()))?;
     let stopped = stop < total;
-    if !stopped && !fin.exists() {
-        if cfg.train.precise_bn_batches > 0 {
-            observer.message(&format!(
-                "precise BN: recalibrating the running statistics on {} training batches",
-                cfg.train.precise_bn_batches
-            ));
-            recalibrate_bn(&ctx, &net)?;
-        }
-        save_checkpoint(&fin, &net.varmap, Some(&opt), &ctx.meta(total, f64::NAN))?;
+    if !stopped && phase.state() != PhaseState::Done {
+        phase.finish(&net.varmap, &opt, || {
+            let n = cfg.train.precise_bn_batches;
+            if n > 0 {
+                observer.message(&format!(
+                    "precise BN: recalibrating the running statistics on {n} training batches"
+                ));
+                recalibrate_bn(cfg, &data, &net, phase.precise_bn_steps(n))?;
+            }
+            Ok::<(), Error>(())
+        })?;
     }
     let (mut metrics, mut eval_wall_s) = (None, 0.0);
-    if !stopped && !options.skip_eval {
+    if !stopped && evaluation == Evaluation::Run {
         let t = Instant::now();
         observer.message("evaluating");
-        let model = FinetunedModel::from_parts(cfg.clone(), net, fin.clone());
+        let model = FinetunedModel::from_parts(cfg.clone(), net, phase.final_path());
         metrics = Some(model.evaluate_into(run_dir)?);
         eval_wall_s = t.elapsed().as_secs_f64();
     }
-    let losses = logged_losses(&ctx.dir.metrics_path())?;
+    let losses = calico_train::logged_losses(&phase.dir().metrics_path())?;
     let summary = FinetuneSummary {
         run_dir: run_dir.to_path_buf(),
         keyframes: data.len(),
@@ -222,19 +185,20 @@ pub fn run(
         stopped,
         metrics,
     };
-    let json = serde_json::to_string_pretty(&summary).map_err(|e| Error::InvalidArgument(e.to_string()))?;
-    calico_train::write_atomic(&run_dir.join("summary.json"), json.as_bytes())?;
+    open.write_summary(&summary)?;
     Ok(summary)
 }
 
 /// Continues the run in `run_dir` with the config stored there.
-pub fn resume(run_dir: &Path, options: &RunOptions, observer: &mut dyn Observer) -> Result<FinetuneSummary> {
-    let cfg = FinetuneConfig::load(&run_dir.join("config.toml"))?;
-    let options = RunOptions {
-        resume: true,
-        ..options.clone()
-    };
-    run(&cfg, run_dir, &options, observer)
+pub fn resume(
+    run_dir: &Path,
+    options: &RunOptions,
+    evaluation: Evaluation,
+    observer: &mut dyn Observer<()>,
+) -> Result<FinetuneSummary> {
+    calico_train::resume(run_dir, options, FinetuneConfig::load, |cfg, dir, options| {
+        run(cfg, dir, options, evaluation, observer)
+    })
 }
 
 /// Scene names a run prints on its "label fraction" line (every name is in `summary.json`).
@@ -252,51 +216,17 @@ fn name_list(names: &[String], shown: usize) -> String {
     )
 }
 
-fn train_steps(
-    ctx: &Ctx,
-    net: &Network,
-    opt: &mut AdamW,
-    start: u64,
-    stop: u64,
-    observer: &mut dyn Observer,
-) -> Result<()> {
-    let last = ctx.dir.checkpoint_path("last");
-    let mut log = ctx.dir.metrics_log(Some(start))?;
-    let plan = StepPlan {
-        start,
-        stop,
-        total: ctx.total,
-        workers: ctx.cfg.data.workers,
-        prefetch_batches: ctx.cfg.data.prefetch_batches,
-        checkpoint_every_steps: ctx.cfg.train.checkpoint_every_steps,
-    };
-    calico_train::run_steps(
-        &plan,
-        opt,
-        &mut log,
-        |step| build_batch(ctx.data, ctx.cfg, step),
-        |opt, step, batch| train_step(ctx, net, opt, batch, step),
-        |rec| observer.step(rec),
-        |opt, done, loss| {
-            Ok(save_checkpoint(
-                &last,
-                &net.varmap,
-                Some(opt),
-                &ctx.meta(done, loss),
-            )?)
-        },
-    )
-}
-
 fn train_step(
-    ctx: &Ctx,
+    cfg: &FinetuneConfig,
+    total: u64,
     net: &Network,
     opt: &mut AdamW,
     batch: &TrainBatch,
     step: u64,
+    options: &RunOptions,
 ) -> Result<StepOutcome<()>> {
     let out = net.forward(&batch.input, true)?;
-    let map = match (&batch.map, &ctx.cfg.model.heads.map) {
+    let map = match (&batch.map, &cfg.model.heads.map) {
         (Some(m), Some(h)) => {
             let b = batch.keyframes.len();
             let (nx, ny) = (h.output_grid.nx, h.output_grid.ny);
@@ -304,17 +234,14 @@ fn train_step(
         }
         _ => None,
     };
-    let has_boxes = ctx.cfg.model.heads.object.is_some();
+    let has_boxes = cfg.model.heads.object.is_some();
     let targets = BevFusionTargets {
         boxes: has_boxes.then_some(batch.boxes.as_slice()),
         map: map.as_ref(),
     };
-    let loss = net.model.loss(&out, &targets)?.total;
-    let lr = ctx.cfg.train.optim.lr * ctx.cfg.train.schedule.factor(step, ctx.total);
-    let (loss, stats) = calico_train::backward_step(opt, &loss, lr, step).map_err(|e| match e {
-        calico_train::Error::NonFiniteLoss { step, value } => Error::NonFiniteLoss { step, value },
-        other => other.into(),
-    })?;
+    let loss = options.poison(step, net.model.loss(&out, &targets)?.total)?;
+    let lr = cfg.train.optim.lr * cfg.train.schedule.factor(step, total);
+    let (loss, stats) = calico_train::backward_step(opt, &loss, lr, step)?;
     Ok(StepOutcome {
         epoch: batch.epoch,
         loss,
@@ -324,51 +251,19 @@ fn train_step(
     })
 }
 
-/// Precise BN after the last step: the batches of steps `total..total + precise_bn_batches` (a pure function
-/// of the config and the data, like every training batch) forwarded in training mode under
-/// [`calico_models::nn::recalibrate_batch_norm`]. A run interrupted here redoes it from `last` on resume.
-fn recalibrate_bn(ctx: &Ctx, net: &Network) -> Result<()> {
-    calico_models::nn::recalibrate_batch_norm(ctx.cfg.train.precise_bn_batches, |k| -> Result<()> {
-        let batch = build_batch(ctx.data, ctx.cfg, ctx.total + k as u64)?;
+/// Precise BN after the last step: the batches of `steps` forwarded in training mode under
+/// [`calico_models::nn::recalibrate_batch_norm`].
+fn recalibrate_bn(
+    cfg: &FinetuneConfig,
+    data: &FinetuneData,
+    net: &Network,
+    steps: std::ops::Range<u64>,
+) -> Result<()> {
+    let n = (steps.end - steps.start) as usize;
+    calico_models::nn::recalibrate_batch_norm(n, |k| -> Result<()> {
+        let batch = build_batch(data, cfg, steps.start + k as u64)?;
         net.forward(&batch.input, true)?;
         Ok(())
-    })
-}
-
-/// Restores weights, optimizer and data position from `last`; returns the step to continue from.
-fn restore(ctx: &Ctx, last: &Path, net: &Network, opt: &mut AdamW) -> Result<u64> {
-    let ckpt = LoadedCheckpoint::read(last, &net.device)?;
-    let step = ckpt.resume_step(ctx.total, |step| ctx.meta(step, 0.0).rng)?;
-    ckpt.restore_model(&net.varmap)?;
-    ckpt.restore_optimizer(opt)?;
-    Ok(step)
-}
-
-/// `loss.png`: every logged step, across resumes.
-fn plot_loss(ctx: &Ctx) -> Result<()> {
-    let name = format!("{} loss", ctx.cfg.task.name());
-    Ok(calico_train::plot_logged_loss(
-        &ctx.dir,
-        "fine-tuning loss",
-        &name,
-    )?)
-}
-
-/// `(step, loss)` of every line of a metrics log (empty when there is none).
-pub fn logged_losses(path: &Path) -> Result<Vec<(f64, f64)>> {
-    Ok(calico_train::logged_losses(path)?)
-}
-
-/// Reads `summary.json` of a finished run folder, if there is one.
-pub fn read_summary(run_dir: &Path) -> Result<Option<serde_json::Value>> {
-    let path = run_dir.join("summary.json");
-    if !path.is_file() {
-        return Ok(None);
-    }
-    let text = std::fs::read_to_string(&path).map_err(io_err("read", &path))?;
-    serde_json::from_str(&text).map(Some).map_err(|e| Error::Run {
-        path,
-        reason: e.to_string(),
     })
 }
 

@@ -6,7 +6,7 @@
 //! (`ego_from_lidar` is the identity), so a detection of the model is already a Waymo box: no transform is
 //! applied between the head's output and the metrics.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use calico_data::{DatasetKind, WaymoClass};
 use calico_eval::waymo::{WaymoFrameKey, WaymoPrediction, class_key};
@@ -15,7 +15,9 @@ use calico_models::config::NUSCENES_CLASSES;
 use calico_models::heads::Detection;
 use serde::{Deserialize, Serialize};
 
-use crate::error::{Error, Result, io_err};
+use calico_io::io_err;
+
+use crate::error::{Error, Result};
 
 /// The detection classes of a Waymo fine-tune, in head order: the three classes the official leaderboard
 /// averages. `TYPE_SIGN` labels are not trained on (the synthetic world has none).
@@ -123,7 +125,7 @@ impl WaymoResults {
     /// Writes the file atomically.
     pub fn write(&self, path: &Path) -> Result<()> {
         let json = serde_json::to_vec(self).map_err(|e| Error::InvalidArgument(e.to_string()))?;
-        calico_train::write_atomic(path, &json)?;
+        calico_io::write_atomic(path, &json)?;
         Ok(())
     }
 
@@ -135,77 +137,6 @@ impl WaymoResults {
             reason: format!("not a results_waymo.json file: {e}"),
         })
     }
-}
-
-/// Writes the synthetic world as a Waymo dataset into `root` unless it is there: `segments` segments of the
-/// tiny simulator (seed `seed`, four 10 Hz frames each, five lasers, five cameras), every third one (in file
-/// order) in `root/validation`, the others in `root/training`. Returns whether it wrote. A non-empty `root`
-/// without both sub-folders' `*.tfrecord` files is refused; the world is written next to `root` and renamed
-/// into place, so an interrupted write leaves no partial dataset.
-pub fn ensure_synthetic_waymo(
-    root: &Path,
-    segments: usize,
-    seed: u64,
-    progress: &(dyn Fn(u64) + Sync),
-) -> Result<bool> {
-    let has = |sub: &str| calico_data::dataset_exists(DatasetKind::Waymo, &root.join(sub), "");
-    if has("training") && has("validation") {
-        return Ok(false);
-    }
-    if segments < 2 {
-        return Err(Error::InvalidArgument(format!(
-            "the synthetic Waymo world needs at least 2 segments, got {segments}"
-        )));
-    }
-    if root.exists()
-        && std::fs::read_dir(root)
-            .map_err(io_err("read folder", root))?
-            .next()
-            .is_some()
-    {
-        return Err(Error::Run {
-            path: root.to_path_buf(),
-            reason: "is not empty but holds no training/ and validation/ Waymo segments; remove it or point \
-                     data.root elsewhere"
-                .into(),
-        });
-    }
-    let mut sim = calico_sim::SimConfig::tiny();
-    sim.scenes = segments;
-    sim.seed = seed;
-    sim.validate()?;
-    let name = root
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "waymo-synthetic".into());
-    let parent = root
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(parent).map_err(io_err("create folder", parent))?;
-    let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(io_err("remove", &tmp))?;
-    }
-    let all = tmp.join("all");
-    let summary = calico_sim::generate_waymo(&sim, &all, &calico_sim::WaymoOptions::default(), progress)?;
-    let mut files: Vec<PathBuf> = summary.files.clone();
-    files.sort();
-    for (i, file) in files.iter().enumerate() {
-        let sub = tmp.join(if i % 3 == 2 { "validation" } else { "training" });
-        std::fs::create_dir_all(&sub).map_err(io_err("create folder", &sub))?;
-        let name = file.file_name().ok_or_else(|| Error::Run {
-            path: file.clone(),
-            reason: "segment file has no name".into(),
-        })?;
-        std::fs::rename(file, sub.join(name)).map_err(io_err("move", file))?;
-    }
-    std::fs::remove_dir_all(&all).map_err(io_err("remove", &all))?;
-    if root.exists() {
-        std::fs::remove_dir(root).map_err(io_err("remove", root))?;
-    }
-    std::fs::rename(&tmp, root).map_err(io_err("rename into place", root))?;
-    Ok(true)
 }
 
 #[cfg(test)]

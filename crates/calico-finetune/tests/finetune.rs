@@ -1,13 +1,14 @@
 //! End-to-end tests on a very small synthetic world: encoder loading from a pre-training checkpoint, the
 //! label fraction, determinism and exact resume, a fine-tune that learns, the submission, and segmentation.
 
+use calico_train::RunConfig as _;
 use std::path::Path;
 use std::sync::OnceLock;
 
 use calico_data::SceneDataset;
 use calico_finetune::{
     CAMERA_PREFIX, Error, FinetuneConfig, FinetuneData, FinetunedModel, LIDAR_PREFIX, Network, Preset,
-    RunOptions, Silent, Task, build_batch, label_detections, load_init, logged_losses, schedule_steps,
+    RunOptions, Silent, Task, build_batch, label_detections, load_init, schedule_steps,
 };
 use calico_models::config::Modality;
 use calico_models::lidar::LidarEncoder;
@@ -85,6 +86,17 @@ fn fake_pretrain_run(dir: &Path, cfg: &FinetuneConfig) -> VarMap {
         extra: serde_json::json!({"stage": "prc"}),
     };
     save_checkpoint(&dir.join("prc/checkpoints/final.safetensors"), &vm, None, &meta).unwrap();
+    calico_train::Exports {
+        method: "prc".into(),
+        parts: vec![calico_train::ExportedPart {
+            prefix: LIDAR_PREFIX.into(),
+            phase: "prc".into(),
+            checkpoint: "prc/checkpoints/final.safetensors".into(),
+            config: serde_json::to_value(&pre.lidar).unwrap(),
+        }],
+    }
+    .write(dir)
+    .unwrap();
     vm
 }
 
@@ -181,7 +193,7 @@ fn training_batches_hold_only_the_fraction() {
 }
 
 fn losses(dir: &Path) -> Vec<f64> {
-    logged_losses(&dir.join("metrics.jsonl"))
+    calico_train::logged_losses(&dir.join("metrics.jsonl"))
         .unwrap()
         .into_iter()
         .map(|p| p.1)
@@ -193,26 +205,23 @@ fn same_seed_same_losses_and_resume_is_exact() {
     let mut cfg = small(Task::Detection, Modality::Lidar);
     cfg.train.max_steps = Some(4);
     let tmp = tempfile::tempdir().unwrap();
-    let skip = RunOptions {
-        skip_eval: true,
-        ..Default::default()
-    };
+    let skip = RunOptions::default();
     let (a, b, c) = (tmp.path().join("a"), tmp.path().join("b"), tmp.path().join("c"));
-    calico_finetune::run(&cfg, &a, &skip, &mut Silent).unwrap();
-    calico_finetune::run(&cfg, &b, &skip, &mut Silent).unwrap();
+    calico_finetune::run(&cfg, &a, &skip, calico_finetune::Evaluation::Skip, &mut Silent).unwrap();
+    calico_finetune::run(&cfg, &b, &skip, calico_finetune::Evaluation::Skip, &mut Silent).unwrap();
     assert_eq!(losses(&a), losses(&b));
     assert_eq!(losses(&a).len(), 4);
     let stop = RunOptions {
         stop_at_step: Some(2),
         ..skip.clone()
     };
-    let s = calico_finetune::run(&cfg, &c, &stop, &mut Silent).unwrap();
+    let s = calico_finetune::run(&cfg, &c, &stop, calico_finetune::Evaluation::Skip, &mut Silent).unwrap();
     assert!(s.stopped && s.metrics.is_none());
     assert!(matches!(
-        calico_finetune::run(&cfg, &c, &skip, &mut Silent),
-        Err(Error::Run { .. })
+        calico_finetune::run(&cfg, &c, &skip, calico_finetune::Evaluation::Skip, &mut Silent),
+        Err(Error::Train(calico_train::Error::RunExists { .. }))
     ));
-    calico_finetune::resume(&c, &skip, &mut Silent).unwrap();
+    calico_finetune::resume(&c, &skip, calico_finetune::Evaluation::Skip, &mut Silent).unwrap();
     assert_eq!(losses(&a), losses(&c));
     let wa = LoadedCheckpoint::read(&a.join("checkpoints/final.safetensors"), &Device::Cpu).unwrap();
     let wc = LoadedCheckpoint::read(&c.join("checkpoints/final.safetensors"), &Device::Cpu).unwrap();
@@ -228,24 +237,28 @@ fn same_seed_same_losses_and_resume_is_exact() {
     // Another seed gives other losses.
     let mut other = cfg.clone();
     other.seed = 1;
-    calico_finetune::run(&other, &tmp.path().join("d"), &skip, &mut Silent).unwrap();
+    calico_finetune::run(
+        &other,
+        &tmp.path().join("d"),
+        &skip,
+        calico_finetune::Evaluation::Skip,
+        &mut Silent,
+    )
+    .unwrap();
     assert_ne!(losses(&a), losses(&tmp.path().join("d")));
 }
 
 #[test]
 fn precise_bn_rewrites_only_the_running_statistics() {
     let tmp = tempfile::tempdir().unwrap();
-    let skip = RunOptions {
-        skip_eval: true,
-        ..Default::default()
-    };
+    let skip = RunOptions::default();
     let net = Network::new(&small(Task::Detection, Modality::Lidar)).unwrap();
     for batches in [0usize, 3] {
         let mut cfg = small(Task::Detection, Modality::Lidar);
         cfg.train.max_steps = Some(2);
         cfg.train.precise_bn_batches = batches;
         let dir = tmp.path().join(format!("bn{batches}"));
-        calico_finetune::run(&cfg, &dir, &skip, &mut Silent).unwrap();
+        calico_finetune::run(&cfg, &dir, &skip, calico_finetune::Evaluation::Skip, &mut Silent).unwrap();
         let last = LoadedCheckpoint::read(&dir.join("checkpoints/last.safetensors"), &Device::Cpu).unwrap();
         let fin = LoadedCheckpoint::read(&dir.join("checkpoints/final.safetensors"), &Device::Cpu).unwrap();
         let (mut stats, mut changed) = (0, 0);
@@ -284,7 +297,14 @@ fn a_tiny_finetune_lowers_its_loss_and_writes_a_valid_submission() {
     cfg.data.augmentation = calico_geometry::BevAugmentationConfig::none();
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("run");
-    let s = calico_finetune::run(&cfg, &dir, &RunOptions::default(), &mut Silent).unwrap();
+    let s = calico_finetune::run(
+        &cfg,
+        &dir,
+        &RunOptions::default(),
+        calico_finetune::Evaluation::Run,
+        &mut Silent,
+    )
+    .unwrap();
     let l = losses(&dir);
     let (head, tail) = ((l[0] + l[1]) / 2.0, (l[l.len() - 2] + l[l.len() - 1]) / 2.0);
     assert!(tail < 0.7 * head, "loss {head} -> {tail}: {l:?}");
@@ -351,7 +371,14 @@ fn segmentation_fusion_runs_and_reports_miou() {
     cfg.validate().unwrap();
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("seg");
-    let s = calico_finetune::run(&cfg, &dir, &RunOptions::default(), &mut Silent).unwrap();
+    let s = calico_finetune::run(
+        &cfg,
+        &dir,
+        &RunOptions::default(),
+        calico_finetune::Evaluation::Run,
+        &mut Silent,
+    )
+    .unwrap();
     let miou = s.metrics.and_then(|m| m.miou()).unwrap();
     assert!((0.0..=1.0).contains(&miou));
     let json: serde_json::Value =
@@ -401,11 +428,8 @@ fn encoder_lr_scale_zero_keeps_the_pretrained_encoder_and_trains_the_rest() {
     cfg.train.max_steps = Some(2);
     cfg.train.encoder_lr_scale = 0.0;
     let dir = tmp.path().join("frozen");
-    let skip = RunOptions {
-        skip_eval: true,
-        ..Default::default()
-    };
-    calico_finetune::run(&cfg, &dir, &skip, &mut Silent).unwrap();
+    let skip = RunOptions::default();
+    calico_finetune::run(&cfg, &dir, &skip, calico_finetune::Evaluation::Skip, &mut Silent).unwrap();
     let init = Network::new(&cfg).unwrap();
     load_init(&init, &cfg, &run).unwrap();
     let fin = LoadedCheckpoint::read(&dir.join("checkpoints/final.safetensors"), &Device::Cpu).unwrap();

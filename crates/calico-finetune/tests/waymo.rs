@@ -2,6 +2,7 @@
 //! fraction keeps whole segments, a few-step run writes the Waymo metrics, the same seed gives the same losses,
 //! map segmentation is refused, the Waymo pre-training encoder fits, and the run folder lock.
 
+use calico_train::RunConfig as _;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
@@ -9,7 +10,7 @@ use calico_data::{ClassLabel, DatasetKind, SceneDataset, WaymoClass};
 use calico_finetune::{
     Error, FinetuneConfig, FinetuneData, FinetunedModel, LIDAR_PREFIX, Network, Preset, RunOptions, Silent,
     Task, WAYMO_CLASSES, WaymoResults, build_batch, class_index, head_num_classes, label_detections,
-    load_init, logged_losses, schedule_steps,
+    load_init, schedule_steps,
 };
 use calico_models::config::Modality;
 use calico_models::lidar::LidarEncoder;
@@ -67,7 +68,7 @@ fn small() -> FinetuneConfig {
 }
 
 fn losses(dir: &Path) -> Vec<f64> {
-    logged_losses(&dir.join("metrics.jsonl"))
+    calico_train::logged_losses(&dir.join("metrics.jsonl"))
         .unwrap()
         .into_iter()
         .map(|p| p.1)
@@ -134,8 +135,14 @@ fn segmentation_is_refused_for_waymo() {
         "{err}"
     );
     let tmp = tempfile::tempdir().unwrap();
-    let err =
-        calico_finetune::run(&seg, &tmp.path().join("seg"), &RunOptions::default(), &mut Silent).unwrap_err();
+    let err = calico_finetune::run(
+        &seg,
+        &tmp.path().join("seg"),
+        &RunOptions::default(),
+        calico_finetune::Evaluation::Run,
+        &mut Silent,
+    )
+    .unwrap_err();
     assert!(matches!(err, Error::InvalidArgument(_)), "{err}");
     assert!(!tmp.path().join("seg").exists());
     // Also through an override of a Waymo detection config.
@@ -197,7 +204,14 @@ fn a_few_steps_write_the_waymo_metrics() {
     cfg.train.max_steps = Some(3);
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("run");
-    let s = calico_finetune::run(&cfg, &dir, &RunOptions::default(), &mut Silent).unwrap();
+    let s = calico_finetune::run(
+        &cfg,
+        &dir,
+        &RunOptions::default(),
+        calico_finetune::Evaluation::Run,
+        &mut Silent,
+    )
+    .unwrap();
     assert_eq!((s.end_step, losses(&dir).len()), (3, 3));
     let report = s.metrics.as_ref().and_then(|m| m.waymo()).unwrap().clone();
     assert!(s.metrics.as_ref().unwrap().detection().is_none());
@@ -258,18 +272,15 @@ fn same_seed_same_losses() {
     let mut cfg = small();
     cfg.train.max_steps = Some(3);
     let tmp = tempfile::tempdir().unwrap();
-    let skip = RunOptions {
-        skip_eval: true,
-        ..Default::default()
-    };
+    let skip = RunOptions::default();
     let (a, b, c) = (tmp.path().join("a"), tmp.path().join("b"), tmp.path().join("c"));
-    calico_finetune::run(&cfg, &a, &skip, &mut Silent).unwrap();
-    calico_finetune::run(&cfg, &b, &skip, &mut Silent).unwrap();
+    calico_finetune::run(&cfg, &a, &skip, calico_finetune::Evaluation::Skip, &mut Silent).unwrap();
+    calico_finetune::run(&cfg, &b, &skip, calico_finetune::Evaluation::Skip, &mut Silent).unwrap();
     assert_eq!(losses(&a).len(), 3);
     assert_eq!(losses(&a), losses(&b));
     let mut other = cfg.clone();
     other.seed = 1;
-    calico_finetune::run(&other, &c, &skip, &mut Silent).unwrap();
+    calico_finetune::run(&other, &c, &skip, calico_finetune::Evaluation::Skip, &mut Silent).unwrap();
     assert_ne!(losses(&a), losses(&c));
 }
 
@@ -298,6 +309,17 @@ fn a_waymo_pretraining_encoder_loads_and_a_nuscenes_one_does_not() {
         extra: serde_json::json!({"stage": "prc"}),
     };
     save_checkpoint(&run.join("prc/checkpoints/final.safetensors"), &vm, None, &meta).unwrap();
+    calico_train::Exports {
+        method: "prc".into(),
+        parts: vec![calico_train::ExportedPart {
+            prefix: LIDAR_PREFIX.into(),
+            phase: "prc".into(),
+            checkpoint: "prc/checkpoints/final.safetensors".into(),
+            config: serde_json::to_value(&pre.lidar).unwrap(),
+        }],
+    }
+    .write(&run)
+    .unwrap();
     let report = load_init(&Network::new(&waymo).unwrap(), &waymo, &run).unwrap();
     assert_eq!(report.loaded.len(), 1);
     assert_eq!(report.loaded[0].prefix, LIDAR_PREFIX);
@@ -319,11 +341,9 @@ fn a_run_folder_in_use_is_refused_and_a_stale_lock_does_not_block_resume() {
     std::fs::create_dir_all(&dir).unwrap();
     let holder = std::fs::File::create(dir.join("run.lock")).unwrap();
     holder.try_lock().unwrap();
-    let skip = RunOptions {
-        skip_eval: true,
-        ..Default::default()
-    };
-    let err = calico_finetune::run(&cfg, &dir, &skip, &mut Silent).unwrap_err();
+    let skip = RunOptions::default();
+    let err =
+        calico_finetune::run(&cfg, &dir, &skip, calico_finetune::Evaluation::Skip, &mut Silent).unwrap_err();
     assert!(
         matches!(err, Error::Train(calico_train::Error::RunLocked { .. })),
         "{err}"
@@ -340,12 +360,12 @@ fn a_run_folder_in_use_is_refused_and_a_stale_lock_does_not_block_resume() {
         ..skip.clone()
     };
     assert!(
-        calico_finetune::run(&cfg, &dir, &stop, &mut Silent)
+        calico_finetune::run(&cfg, &dir, &stop, calico_finetune::Evaluation::Skip, &mut Silent)
             .unwrap()
             .stopped
     );
     assert!(dir.join("run.lock").exists());
-    let s = calico_finetune::resume(&dir, &skip, &mut Silent).unwrap();
+    let s = calico_finetune::resume(&dir, &skip, calico_finetune::Evaluation::Skip, &mut Silent).unwrap();
     assert_eq!((s.start_step, s.end_step), (1, 2));
     // While this process holds the lock of a folder, a second run into it is refused.
     let again = std::fs::OpenOptions::new()
@@ -353,28 +373,7 @@ fn a_run_folder_in_use_is_refused_and_a_stale_lock_does_not_block_resume() {
         .open(dir.join("run.lock"))
         .unwrap();
     again.try_lock().unwrap();
-    let err = calico_finetune::resume(&dir, &skip, &mut Silent).unwrap_err();
+    let err =
+        calico_finetune::resume(&dir, &skip, calico_finetune::Evaluation::Skip, &mut Silent).unwrap_err();
     assert!(err.to_string().contains("in use"), "{err}");
-}
-
-#[test]
-fn the_default_synthetic_waymo_world_has_training_and_validation_segments() {
-    let tmp = tempfile::tempdir().unwrap();
-    let root = tmp.path().join("waymo-synthetic");
-    assert!(calico_finetune::ensure_synthetic_waymo(&root, 3, 0, &|_| {}).unwrap());
-    assert_eq!(sorted_segments(&root.join("training")).len(), 2);
-    assert_eq!(sorted_segments(&root.join("validation")).len(), 1);
-    assert!(!calico_finetune::ensure_synthetic_waymo(&root, 3, 0, &|_| {}).unwrap());
-    let leftovers: Vec<_> = std::fs::read_dir(tmp.path())
-        .unwrap()
-        .map(|e| e.unwrap().file_name())
-        .collect();
-    assert_eq!(leftovers.len(), 1, "{leftovers:?}");
-    let other = tmp.path().join("other");
-    std::fs::create_dir_all(&other).unwrap();
-    std::fs::write(other.join("notes.txt"), "x").unwrap();
-    let err = calico_finetune::ensure_synthetic_waymo(&other, 3, 0, &|_| {})
-        .unwrap_err()
-        .to_string();
-    assert!(err.contains("not empty"), "{err}");
 }

@@ -21,6 +21,11 @@ use crate::heads::{
 use crate::lidar::{LidarEncoder, OutGrid, POINT_DIMS};
 use crate::{Error, Result};
 
+/// Prefix of the LiDAR encoder's variables (BEVFusion's checkpoint keys).
+pub const LIDAR_PREFIX: &str = "encoders.lidar.";
+/// Prefix of the camera encoder's variables.
+pub const CAMERA_PREFIX: &str = "encoders.camera.";
+
 /// The fuser's conv weight (what [`crate::fuser::FuserInit::PassThrough`] sets).
 pub const FUSER_WEIGHT: &str = "fuser.0.weight";
 

@@ -26,6 +26,10 @@
 #![deny(missing_docs)]
 #![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
 
+mod error;
+
+pub use error::{Error, Result};
+
 use std::cell::Cell;
 use std::str::FromStr;
 use std::sync::OnceLock;
@@ -34,20 +38,6 @@ use candle_core::Tensor;
 
 /// The environment variable that sets the process-wide [`OpsMode`].
 pub const OPS_ENV: &str = "CALICO_OPS";
-
-/// The one error type of calico-ops.
-#[derive(Debug, thiserror::Error)]
-pub enum Error {
-    /// `CALICO_OPS` holds something other than `fused` or `generic`.
-    #[error("{OPS_ENV}={value:?}: expected `fused` or `generic`")]
-    BadMode {
-        /// The value found.
-        value: String,
-    },
-}
-
-/// `Result` with calico-ops's [`Error`].
-pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 /// Which implementation of an op runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]

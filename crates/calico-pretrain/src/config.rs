@@ -5,7 +5,7 @@
 //! unknown keys (`deny_unknown_fields`), so a typo in a TOML file or an override fails at load time instead of
 //! being ignored. The resolved config is written into the run folder and read back on `--resume`.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::str::FromStr;
 
 use calico_cluster::PoolingConfig;
@@ -15,7 +15,9 @@ use calico_geometry::BevAugmentationConfig;
 use calico_geometry::camera::{ImageAugMode, ImageAugmentationConfig};
 use calico_models::camera::CameraEncoderConfig;
 use calico_models::lidar::LidarEncoderConfig;
+use calico_models::model::{CAMERA_PREFIX, LIDAR_PREFIX};
 use calico_train::{AdamWConfig, CosineSchedule};
+use calico_train::{DeviceSpec, Preset};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
@@ -132,6 +134,16 @@ impl Stage {
         matches!(self, Stage::Rad | Stage::BevDistill | Stage::SimIpu)
     }
 
+    /// The prefixes of the encoders whose weights the stage trains (what its final checkpoint exports):
+    /// the LiDAR stages the LiDAR encoder, the distillation stages the camera encoder, SimIPU both.
+    pub fn exported_prefixes(self) -> &'static [&'static str] {
+        match self {
+            Stage::Prc | Stage::PointContrast | Stage::PlrcGrid => &[LIDAR_PREFIX],
+            Stage::Rad | Stage::BevDistill => &[CAMERA_PREFIX],
+            Stage::SimIpu => &[LIDAR_PREFIX, CAMERA_PREFIX],
+        }
+    }
+
     /// A stable number for seed derivation.
     pub(crate) fn id(self) -> u64 {
         match self {
@@ -141,69 +153,6 @@ impl Stage {
             Stage::Rad => 4,
             Stage::BevDistill => 5,
             Stage::SimIpu => 6,
-        }
-    }
-}
-
-/// The compute device: `cpu` or `cuda:N` (the latter needs the crate's `cuda` feature).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(try_from = "String", into = "String")]
-pub enum DeviceSpec {
-    /// The CPU (candle and rayon use every available core).
-    Cpu,
-    /// CUDA device `ordinal`.
-    Cuda(usize),
-}
-
-impl FromStr for DeviceSpec {
-    type Err = Error;
-    fn from_str(s: &str) -> Result<Self> {
-        if s == "cpu" {
-            return Ok(DeviceSpec::Cpu);
-        }
-        let n = s
-            .strip_prefix("cuda:")
-            .or(if s == "cuda" { Some("0") } else { None });
-        match n.map(str::parse::<usize>) {
-            Some(Ok(n)) => Ok(DeviceSpec::Cuda(n)),
-            _ => Err(Error::InvalidArgument(format!(
-                "unknown device `{s}` (expected cpu or cuda:N)"
-            ))),
-        }
-    }
-}
-
-impl TryFrom<String> for DeviceSpec {
-    type Error = Error;
-    fn try_from(s: String) -> Result<Self> {
-        s.parse()
-    }
-}
-
-impl From<DeviceSpec> for String {
-    fn from(d: DeviceSpec) -> String {
-        d.to_string()
-    }
-}
-
-impl std::fmt::Display for DeviceSpec {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            DeviceSpec::Cpu => write!(f, "cpu"),
-            DeviceSpec::Cuda(n) => write!(f, "cuda:{n}"),
-        }
-    }
-}
-
-impl DeviceSpec {
-    /// The candle device; `cuda:N` fails with a clear message unless built with the `cuda` feature.
-    pub fn device(self) -> Result<candle_core::Device> {
-        match self {
-            DeviceSpec::Cpu => Ok(candle_core::Device::Cpu),
-            DeviceSpec::Cuda(n) if cfg!(feature = "cuda") => Ok(candle_core::Device::new_cuda(n)?),
-            DeviceSpec::Cuda(n) => Err(Error::InvalidArgument(format!(
-                "device cuda:{n} needs a build with the `cuda` feature (cargo run -p xtask --features cuda -- pretrain ...)"
-            ))),
         }
     }
 }
@@ -306,28 +255,6 @@ pub struct PretrainConfig {
     pub prc: StageConfig,
     /// The camera stage (RAD or BEVDistill).
     pub rad: StageConfig,
-}
-
-/// The named presets.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub enum Preset {
-    /// CPU-sized: the built-in synthetic world, small encoders; the whole default run takes minutes.
-    Tiny,
-    /// The paper's setup on nuScenes (spec §2, §4.6, §11).
-    Nuscenes,
-}
-
-impl FromStr for Preset {
-    type Err = Error;
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "tiny" => Ok(Preset::Tiny),
-            "nuscenes" => Ok(Preset::Nuscenes),
-            _ => Err(Error::InvalidArgument(format!(
-                "unknown preset `{s}` (expected tiny or nuscenes)"
-            ))),
-        }
-    }
 }
 
 impl PretrainConfig {
@@ -459,28 +386,6 @@ impl PretrainConfig {
         }
     }
 
-    /// Parses a TOML document (`origin` names it in errors); unknown keys are refused.
-    pub fn from_toml_str(text: &str, origin: &Path) -> Result<Self> {
-        calico_train::config::from_toml_str(text, origin, Self::validate)
-    }
-
-    /// Reads a TOML file.
-    pub fn load(path: &Path) -> Result<Self> {
-        calico_train::config::load(path, Self::validate)
-    }
-
-    /// The config as a TOML document.
-    pub fn to_toml(&self) -> Result<String> {
-        Ok(calico_train::config::to_toml(self)?)
-    }
-
-    /// Applies `key=value` overrides with dotted keys (`prc.epochs=3`, `data.root=/data/nuscenes`,
-    /// `loss.prc_alpha=0.9`). Values are TOML (`3`, `1e-3`, `true`, `[0.9, 1.1]`, `"text"`); a value that does
-    /// not parse as TOML is taken as a string. The result is re-checked strictly, so an unknown key fails.
-    pub fn with_overrides<S: AsRef<str>>(&self, overrides: &[S]) -> Result<Self> {
-        calico_train::config::with_overrides(self, overrides, Self::validate)
-    }
-
     /// The config adapted to a dataset format: `data.format`, the format's default pooling
     /// ([`crate::default_pooling`]: ground at z = 0 for Waymo's vehicle frame) and, for Waymo, the pillar z
     /// range `[-2, 4]` m of the vehicle frame (mmdetection3d's Waymo range) instead of nuScenes' LiDAR-frame
@@ -510,37 +415,6 @@ impl PretrainConfig {
             .pool_cache
             .clone()
             .unwrap_or_else(|| self.data.root.join("calico_cache").join("pool"))
-    }
-
-    /// Checks the ranges the sub-configs do not check themselves.
-    pub fn validate(&self) -> Result<()> {
-        let bad = |what: String| Err(Error::InvalidArgument(what));
-        if self.data.sweeps == 0 {
-            return bad("data.sweeps must be at least 1 (it counts the keyframe)".into());
-        }
-        if self.data.workers == 0 || self.data.prefetch_batches == 0 {
-            return bad("data.workers and data.prefetch_batches must be at least 1".into());
-        }
-        for (name, s) in [("prc", &self.prc), ("rad", &self.rad)] {
-            if s.epochs == 0 || s.batch_size == 0 || s.checkpoint_every_steps == 0 {
-                return bad(format!(
-                    "{name}.epochs, {name}.batch_size and {name}.checkpoint_every_steps must be >= 1"
-                ));
-            }
-        }
-        if self.head.hidden_dim == 0 || self.head.out_dim == 0 {
-            return bad("head.hidden_dim and head.out_dim must be >= 1".into());
-        }
-        if self.sampler.n_rich + self.sampler.n_less == 0 {
-            return bad("sampler.n_rich + sampler.n_less must be >= 1".into());
-        }
-        self.data.views.validate()?;
-        self.data.t3.validate()?;
-        self.data.image.validate()?;
-        self.pooling.validate()?;
-        self.loss.validate()?;
-        self.camera.validate()?;
-        self.check_distillation_grids()
     }
 
     /// Distillation compares the camera BEV with the LiDAR teacher's: RAD pools both at the points' metric
@@ -598,9 +472,46 @@ impl PretrainConfig {
     }
 }
 
+impl calico_train::RunConfig for PretrainConfig {
+    type Error = Error;
+
+    /// Checks the ranges the sub-configs do not check themselves.
+    fn validate(&self) -> Result<()> {
+        let bad = |what: String| Err(Error::InvalidArgument(what));
+        if self.data.sweeps == 0 {
+            return bad("data.sweeps must be at least 1 (it counts the keyframe)".into());
+        }
+        if self.data.workers == 0 || self.data.prefetch_batches == 0 {
+            return bad("data.workers and data.prefetch_batches must be at least 1".into());
+        }
+        for (name, s) in [("prc", &self.prc), ("rad", &self.rad)] {
+            if s.epochs == 0 || s.batch_size == 0 || s.checkpoint_every_steps == 0 {
+                return bad(format!(
+                    "{name}.epochs, {name}.batch_size and {name}.checkpoint_every_steps must be >= 1"
+                ));
+            }
+        }
+        if self.head.hidden_dim == 0 || self.head.out_dim == 0 {
+            return bad("head.hidden_dim and head.out_dim must be >= 1".into());
+        }
+        if self.sampler.n_rich + self.sampler.n_less == 0 {
+            return bad("sampler.n_rich + sampler.n_less must be >= 1".into());
+        }
+        self.data.views.validate()?;
+        self.data.t3.validate()?;
+        self.data.image.validate()?;
+        self.pooling.validate()?;
+        self.loss.validate()?;
+        self.camera.validate()?;
+        self.check_distillation_grids()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use calico_train::RunConfig as _;
+    use std::path::Path;
 
     #[test]
     fn methods_and_devices_parse() {

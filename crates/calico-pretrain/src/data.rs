@@ -8,8 +8,6 @@
 //! images and the camera geometry (any number of cameras: six for nuScenes, five for Waymo). Nothing in a batch
 //! depends on which thread built it or when.
 
-use std::path::Path;
-
 use calico_contrast::{BevBox, SamplerConfig, Shortfall, random_grid_regions, sample_points};
 use calico_data::{
     AnyDataset, CameraFrame, DatasetKind, DatasetSpec, LoadOptions, SceneDataset, open_dataset,
@@ -22,7 +20,7 @@ use rayon::prelude::*;
 use crate::config::{PretrainConfig, Stage};
 use crate::error::{Error, Result};
 use crate::regions::{PoolReport, RegionCache, kept_ids};
-use crate::warp::{ImageBatch, SampleImages, augment_images};
+use calico_images::{ImageBatch, SampleImages, augment_images};
 
 /// One keyframe as the pre-training needs it.
 #[derive(Debug, Clone)]
@@ -369,12 +367,7 @@ fn scene_images(
             cfg.data.image.final_size_wh_px, cfg.camera.vtransform.image_size_hw_px
         )));
     }
-    augment_images(cameras, &cfg.data.image, bev_aug, rng)
-}
-
-/// Whether a dataset of `kind` is at `root` (nuScenes: `root/<version>/sample.json`; Waymo: a `*.tfrecord`).
-pub fn dataset_exists(kind: DatasetKind, root: &Path, version: &str) -> bool {
-    calico_data::dataset_exists(kind, root, version)
+    Ok(augment_images(cameras, &cfg.data.image, bev_aug, rng)?)
 }
 
 #[cfg(test)]

@@ -1,20 +1,13 @@
 //! The one error type of calico-pretrain.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// Everything that can stop a pre-training run.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    /// A file or folder could not be read or written.
-    #[error("{op} failed for {path}: {source}")]
-    Io {
-        /// What was being done (`read`, `write`, `create folder`, ...).
-        op: &'static str,
-        /// The file or folder.
-        path: PathBuf,
-        /// The underlying error.
-        source: std::io::Error,
-    },
+    /// A file or folder could not be read or written (calico-io names the operation and the path).
+    #[error(transparent)]
+    Io(#[from] calico_io::Error),
     /// An argument or a combination of settings is out of range.
     #[error("invalid argument: {0}")]
     InvalidArgument(String),
@@ -33,21 +26,6 @@ pub enum Error {
         path: PathBuf,
         /// What is wrong.
         reason: String,
-    },
-    /// The loss (or the gradient norm) became NaN or infinite; the run stops and the last good checkpoint stays.
-    #[error(
-        "{stage} loss is not finite ({value}) at step {step}; the run stopped and kept the last good checkpoint ({})",
-        checkpoint.as_deref().map_or_else(|| "none written yet".to_string(), |p| p.display().to_string())
-    )]
-    NonFiniteLoss {
-        /// The stage folder name (`prc`, `rad`, ...).
-        stage: String,
-        /// The optimizer step (0-based) at which it happened.
-        step: u64,
-        /// The offending value.
-        value: f64,
-        /// The last good checkpoint, if one was written.
-        checkpoint: Option<PathBuf>,
     },
     /// A data-loading worker thread failed.
     #[error("data loader: {0}")]
@@ -71,9 +49,9 @@ pub enum Error {
     /// Semantic pooling.
     #[error(transparent)]
     Cluster(#[from] calico_cluster::Error),
-    /// Writing the synthetic world.
+    /// The camera image path (augmentation, warp, batches).
     #[error(transparent)]
-    Sim(#[from] calico_sim::Error),
+    Images(#[from] calico_images::Error),
     /// Augmentations and frames.
     #[error(transparent)]
     Geometry(#[from] calico_geometry::Error),
@@ -82,11 +60,11 @@ pub enum Error {
 /// `Result` with calico-pretrain's [`Error`].
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
-/// Wraps an `io::Error` with the operation and the file.
-pub(crate) fn io_err<'a>(op: &'static str, path: &'a Path) -> impl FnOnce(std::io::Error) -> Error + 'a {
-    move |source| Error::Io {
-        op,
-        path: path.to_path_buf(),
-        source,
+impl calico_train::NamedFault for Error {
+    fn train_error_mut(&mut self) -> Option<&mut calico_train::Error> {
+        match self {
+            Error::Train(e) => Some(e),
+            _ => None,
+        }
     }
 }

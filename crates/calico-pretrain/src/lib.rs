@@ -58,22 +58,23 @@ mod data;
 mod error;
 mod ops;
 mod pipeline;
+mod pool_job;
 mod regions;
 mod stages;
 mod train;
-mod warp;
 
-pub use config::{DataConfig, DeviceSpec, HeadConfig, Method, Preset, PretrainConfig, Stage, StageConfig};
+pub use calico_train::{DeviceSpec, Existing, Observer, PhaseOutcome, Preset, RunOptions, Silent};
+pub use config::{DataConfig, HeadConfig, Method, PretrainConfig, Stage, StageConfig};
 pub use data::{
     Batch, Keyframe, PretrainData, SceneItem, View, batch_rng, build_batch, epoch_order, steps_per_epoch,
 };
 pub use error::{Error, Result};
-pub use pipeline::{RunSummary, ensure_synthetic_world, resume, run, synthetic_world_work};
-pub use regions::{CACHE_FORMAT, PoolCache, PoolReport, RegionCache, default_pooling, fnv1a64, pool_stored};
-pub use train::{
-    LossTerms, Observer, RunOptions, Silent, StageFields, StageOutcome, StageSummary, StepRecord,
+pub use pipeline::{RunSummary, resume, run};
+pub use pool_job::{
+    JobPlace, KeyframePooling, PoolJob, PoolManifest, Recompute, Shard, bev_picture_png, pool_keyframes,
 };
-pub use warp::{IMAGENET_MEAN, IMAGENET_STD, ImageBatch, SampleImages, augment_images, warp_image};
+pub use regions::{CACHE_FORMAT, PoolCache, PoolReport, RegionCache, default_pooling, fnv1a64, pool_stored};
+pub use train::{LossTerms, StageFields, StageSummary, StepRecord};
 
 /// Threads candle's CPU kernels (and rayon) use: `RAYON_NUM_THREADS` when set, else every available core.
 pub fn compute_threads() -> usize {

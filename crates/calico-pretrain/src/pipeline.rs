@@ -1,17 +1,20 @@
-//! A whole run: the run folder, region ids, every stage of the method in order, the combined loss plot and
-//! `summary.json`; and the built-in synthetic world.
+//! A whole run: the run folder (calico-train's [`OpenRun`]), region ids, every stage of the method in order,
+//! the combined loss plot and `summary.json`.
 
+use calico_train::RunConfig as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use calico_train::Series;
+use calico_train::{ExportedPart, Exports, Observer, OpenRun, PhaseOutcome, RunKind, RunOptions, Series};
 use serde::Serialize;
 
+use calico_models::model::LIDAR_PREFIX;
+
 use crate::config::{PretrainConfig, Stage};
-use crate::data::{PretrainData, dataset_exists};
-use crate::error::{Error, Result, io_err};
+use crate::data::PretrainData;
+use crate::error::{Error, Result};
 use crate::regions::PoolReport;
-use crate::train::{Observer, RunOptions, StageArgs, StageOutcome, StageSummary, run_stage};
+use crate::train::{StageArgs, StageFields, StageSummary, run_stage};
 
 /// What a run did.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -33,36 +36,23 @@ pub struct RunSummary {
 }
 
 /// Starts a new run of `cfg` in `run_dir` (refused when the folder already holds a run unless
-/// `options.resume`), or continues it.
+/// `options.existing` is [`calico_train::Existing::Resume`]), or continues it.
 pub fn run(
     cfg: &PretrainConfig,
     run_dir: &Path,
     options: &RunOptions,
-    observer: &mut dyn Observer,
+    observer: &mut dyn Observer<StageFields>,
 ) -> Result<RunSummary> {
     cfg.validate()?;
     let device = cfg.device.device()?;
     let t0 = Instant::now();
-    let config_path = run_dir.join("config.toml");
-    if config_path.exists() && !options.resume {
-        return Err(Error::Run {
-            path: run_dir.to_path_buf(),
-            reason: "already holds a run; resume it or pick a new folder".into(),
-        });
-    }
-    std::fs::create_dir_all(run_dir).map_err(io_err("create folder", run_dir))?;
-    let _lock = calico_train::lock_run_folder(run_dir, "pre-training")?;
-    if config_path.exists() {
-        let on_disk = PretrainConfig::load(&config_path)?;
-        if &on_disk != cfg {
-            return Err(Error::Run {
-                path: run_dir.to_path_buf(),
-                reason: "config.toml differs from the config to resume with".into(),
-            });
-        }
-    } else {
-        calico_train::write_atomic(&config_path, cfg.to_toml()?.as_bytes())?;
-    }
+    let open = OpenRun::open(
+        run_dir,
+        cfg,
+        RunKind::Pretraining,
+        options.existing,
+        PretrainConfig::load,
+    )?;
     let data = PretrainData::open(cfg)?;
     let stages = cfg.method.stages();
     let needs_regions = stages
@@ -88,7 +78,7 @@ pub fn run(
     for stage in stages {
         let teacher = summaries
             .iter()
-            .find(|s| s.stage == Stage::Prc.name())
+            .find(|s| s.name == Stage::Prc.name())
             .map(|s| s.checkpoint.clone());
         let args = StageArgs {
             cfg,
@@ -100,13 +90,14 @@ pub fn run(
             options,
         };
         let s = run_stage(args, observer)?;
-        stopped = s.outcome == StageOutcome::Stopped;
+        stopped = s.outcome == PhaseOutcome::Stopped;
         summaries.push(s);
         if stopped {
             break;
         }
     }
     plot_run(run_dir, &summaries)?;
+    exports(cfg, &summaries)?.write(run_dir)?;
     let summary = RunSummary {
         run_dir: run_dir.to_path_buf(),
         keyframes: data.len(),
@@ -116,23 +107,55 @@ pub fn run(
         stopped,
         wall_s: t0.elapsed().as_secs_f64(),
     };
-    let json = serde_json::to_string_pretty(&summary).map_err(|e| Error::InvalidArgument(e.to_string()))?;
-    calico_train::write_atomic(&run_dir.join("summary.json"), json.as_bytes())?;
+    open.write_summary(&summary)?;
     Ok(summary)
 }
 
 /// Continues the run in `run_dir` with the config stored there.
-pub fn resume(run_dir: &Path, options: &RunOptions, observer: &mut dyn Observer) -> Result<RunSummary> {
-    let cfg = PretrainConfig::load(&run_dir.join("config.toml"))?;
-    run(
-        &cfg,
-        run_dir,
-        &RunOptions {
-            resume: true,
-            ..options.clone()
-        },
-        observer,
-    )
+pub fn resume(
+    run_dir: &Path,
+    options: &RunOptions,
+    observer: &mut dyn Observer<StageFields>,
+) -> Result<RunSummary> {
+    calico_train::resume(run_dir, options, PretrainConfig::load, |cfg, dir, options| {
+        run(cfg, dir, options, observer)
+    })
+}
+
+/// What the run exports (`encoders.json`): for each encoder, the first finished stage that trains it.
+fn exports(cfg: &PretrainConfig, stages: &[StageSummary]) -> Result<Exports> {
+    let mut parts: Vec<ExportedPart> = Vec::new();
+    for s in stages.iter().filter(|s| s.outcome != PhaseOutcome::Stopped) {
+        let stage = cfg
+            .method
+            .stages()
+            .into_iter()
+            .find(|st| st.name() == s.name)
+            .ok_or_else(|| Error::InvalidArgument(format!("stage {} is not one of the method's", s.name)))?;
+        for &prefix in stage.exported_prefixes() {
+            if parts.iter().any(|p| p.prefix == prefix) {
+                continue;
+            }
+            let config = if prefix == LIDAR_PREFIX {
+                serde_json::to_value(&cfg.lidar)
+            } else {
+                serde_json::to_value(&cfg.camera)
+            }
+            .map_err(|e| Error::InvalidArgument(format!("encoder config as JSON: {e}")))?;
+            parts.push(ExportedPart {
+                prefix: prefix.to_string(),
+                phase: s.name.clone(),
+                checkpoint: PathBuf::from(&s.name)
+                    .join("checkpoints")
+                    .join("final.safetensors"),
+                config,
+            });
+        }
+    }
+    Ok(Exports {
+        method: cfg.method.name().to_string(),
+        parts,
+    })
 }
 
 /// All stage curves in `losses.png`, on a common axis of steps of the whole run.
@@ -146,7 +169,7 @@ fn plot_run(run_dir: &Path, stages: &[StageSummary]) -> Result<()> {
             .collect();
         offset += s.total_steps as f64;
         series.push(Series {
-            name: s.stage.to_string(),
+            name: s.name.clone(),
             points,
         });
     }
@@ -157,63 +180,4 @@ fn plot_run(run_dir: &Path, stages: &[StageSummary]) -> Result<()> {
         (900, 520),
     )?;
     Ok(())
-}
-
-/// Writes the built-in synthetic world (calico-sim's tiny preset with `scenes` scenes) to `root` unless a
-/// dataset is already there. The world is generated into a temporary sibling folder and renamed, so an
-/// interrupted generation never leaves a half dataset at `root`. Returns whether it generated.
-pub fn ensure_synthetic_world(
-    root: &Path,
-    version: &str,
-    scenes: usize,
-    seed: u64,
-    progress: &(dyn Fn(u64) + Sync),
-) -> Result<bool> {
-    if dataset_exists(calico_data::DatasetKind::NuScenes, root, version) {
-        return Ok(false);
-    }
-    if root.exists()
-        && std::fs::read_dir(root)
-            .map_err(io_err("read folder", root))?
-            .next()
-            .is_some()
-    {
-        return Err(Error::Run {
-            path: root.to_path_buf(),
-            reason: format!(
-                "is not empty but holds no {version} dataset; remove it or point data.root elsewhere"
-            ),
-        });
-    }
-    let mut sim = calico_sim::SimConfig::tiny();
-    sim.scenes = scenes;
-    sim.seed = seed;
-    sim.version = version.to_string();
-    sim.validate()?;
-    let name = root
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "synthetic".into());
-    let parent = root
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(parent).map_err(io_err("create folder", parent))?;
-    let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(io_err("remove", &tmp))?;
-    }
-    calico_sim::generate(&sim, &tmp, progress)?;
-    if root.exists() {
-        std::fs::remove_dir(root).map_err(io_err("remove empty folder", root))?;
-    }
-    std::fs::rename(&tmp, root).map_err(io_err("rename", root))?;
-    Ok(true)
-}
-
-/// Work units [`ensure_synthetic_world`] reports through `progress` for `scenes` scenes.
-pub fn synthetic_world_work(scenes: usize) -> u64 {
-    let mut sim = calico_sim::SimConfig::tiny();
-    sim.scenes = scenes;
-    calico_sim::work_units(&sim)
 }

@@ -22,9 +22,11 @@ use std::path::{Path, PathBuf};
 use calico_cluster::GroundRemoval;
 use calico_cluster::{PoolingConfig, PoolingStats, SemanticPooling, StridedPoints};
 use calico_data::{AnyDataset, DatasetKind, StoredKeyframe};
-use rayon::prelude::*;
 
-use crate::error::{Error, Result, io_err};
+use calico_io::io_err;
+
+use crate::error::{Error, Result};
+use crate::pool_job::{PoolJob, pool_keyframes};
 
 /// Version tag of the cache format, part of the parameter hash.
 pub const CACHE_FORMAT: &str = "calico-pool-v1";
@@ -67,7 +69,7 @@ impl PoolCache {
         std::fs::create_dir_all(&dir).map_err(io_err("create folder", &dir))?;
         let config_path = dir.join("config.json");
         if !config_path.exists() {
-            calico_train::write_atomic(&config_path, json.as_bytes())?;
+            calico_io::write_atomic(&config_path, json.as_bytes())?;
         }
         Ok(Self {
             dir,
@@ -107,7 +109,7 @@ impl PoolCache {
         let bytes = match std::fs::read(&path) {
             Ok(b) => b,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            Err(e) => return Err(io_err("read", &path)(e)),
+            Err(e) => return Err(io_err("read", &path)(e).into()),
         };
         if bytes.len() != 4 * n_points {
             return Err(Error::RegionCache {
@@ -132,7 +134,7 @@ impl PoolCache {
     pub fn write(&self, key: &str, ids: &[i32]) -> Result<()> {
         let path = self.path_of(key)?;
         let bytes: Vec<u8> = ids.iter().flat_map(|r| r.to_le_bytes()).collect();
-        calico_train::write_atomic(&path, &bytes)?;
+        calico_io::write_atomic(&path, &bytes)?;
         Ok(())
     }
 }
@@ -199,28 +201,17 @@ impl RegionCache {
 
     /// Pools every keyframe of `indices` (dataset indices) that is not cached yet, in parallel.
     pub fn ensure(&self, dataset: &AnyDataset, indices: &[usize]) -> Result<PoolReport> {
-        let flags: Vec<bool> = indices
-            .par_iter()
-            .map_init(
-                || SemanticPooling::new(self.cache.config().clone()),
-                |pooling, &index| {
-                    let stored = dataset.stored_keyframe(index)?;
-                    if self.cache.read(&stored.key, stored.len())?.is_some() {
-                        return Ok(false);
-                    }
-                    let pooling = pooling
-                        .as_mut()
-                        .map_err(|e| Error::InvalidArgument(e.to_string()))?;
-                    let mut ids = Vec::new();
-                    pool_stored(pooling, &stored.floats, &mut ids)?;
-                    self.cache.write(&stored.key, &ids)?;
-                    Ok(true)
-                },
-            )
-            .collect::<Result<_>>()?;
-        let computed = flags.iter().filter(|&&c| c).count();
+        let (frames, errors) = pool_keyframes(dataset, indices, &self.cache, &PoolJob::default(), &|| {});
+        if let Some(first) = errors.first() {
+            return Err(Error::InvalidArgument(format!(
+                "pooling failed for {} of {} keyframes; first: {first}",
+                errors.len(),
+                indices.len()
+            )));
+        }
+        let computed = frames.iter().filter(|f| !f.cached).count();
         Ok(PoolReport {
-            cached: flags.len() - computed,
+            cached: frames.len() - computed,
             computed,
         })
     }

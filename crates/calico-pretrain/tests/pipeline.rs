@@ -1,11 +1,12 @@
 //! End-to-end tests on a very small synthetic world: a 2-step smoke run of every stage, exact resume, the NaN
 //! guard, data-worker independence and config strictness.
 
+use calico_train::RunConfig as _;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use calico_pretrain::{
-    Error, Method, PretrainConfig, PretrainData, RunOptions, Silent, Stage, StageOutcome, build_batch,
+    Error, Method, PhaseOutcome, PretrainConfig, PretrainData, RunOptions, Silent, Stage, build_batch,
 };
 use calico_train::LoadedCheckpoint;
 use candle_core::Device;
@@ -93,7 +94,7 @@ fn calico_runs_prc_then_rad_and_writes_the_run_folder() {
     for stage in &s.stages {
         assert_eq!(
             (stage.outcome, stage.end_step),
-            (StageOutcome::Finished, 2),
+            (PhaseOutcome::Finished, 2),
             "{stage:?}"
         );
         assert!(stage.first_loss.unwrap().is_finite() && stage.last_loss.unwrap().is_finite());
@@ -155,7 +156,7 @@ fn stop_after_k_steps_and_resume_gives_the_weights_of_2k_steps() {
     assert!(first.stopped);
     assert_eq!(
         (first.stages[0].outcome, first.stages[0].end_step),
-        (StageOutcome::Stopped, 2)
+        (PhaseOutcome::Stopped, 2)
     );
     let halfway = model_weights(&first.stages[0].checkpoint);
     let resumed = calico_pretrain::resume(&split, &RunOptions::default(), &mut Silent).unwrap();
@@ -185,13 +186,13 @@ fn a_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint() {
     let err = calico_pretrain::run(&cfg, &dir, &nan, &mut Silent).unwrap_err();
     let last = dir.join("prc/checkpoints/last.safetensors");
     match &err {
-        Error::NonFiniteLoss {
-            stage,
+        Error::Train(calico_train::Error::NonFiniteLoss {
+            phase,
             step,
             value,
             checkpoint,
-        } => {
-            assert_eq!((stage.as_str(), *step), ("prc", 2));
+        }) => {
+            assert_eq!((phase.as_deref(), *step), (Some("prc"), 2));
             assert!(value.is_nan());
             assert_eq!(checkpoint.as_deref(), Some(last.as_path()));
         }

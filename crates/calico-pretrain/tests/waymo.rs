@@ -1,11 +1,12 @@
 //! Pre-training on a tiny synthetic world written as Waymo TFRecords: the region cache keys Waymo frames by
 //! context and timestamp, PRC and RAD batches build (five cameras), and a two-step CALICO run trains both stages.
 
+use calico_train::RunConfig as _;
 use std::path::Path;
 
 use calico_data::DatasetKind;
 use calico_pretrain::{
-    Method, PoolCache, PretrainConfig, PretrainData, RunOptions, Silent, Stage, StageOutcome, build_batch,
+    Method, PhaseOutcome, PoolCache, PretrainConfig, PretrainData, RunOptions, Silent, Stage, build_batch,
 };
 
 /// One segment of 4 frames (sparse TOP laser, 115 x 77 front images).
@@ -121,7 +122,7 @@ fn waymo_world_pools_builds_batches_and_trains() {
     let summary = calico_pretrain::run(&cfg, &run, &RunOptions::default(), &mut Silent).unwrap();
     assert_eq!(summary.stages.len(), 2);
     for s in &summary.stages {
-        assert_eq!(s.outcome, StageOutcome::Finished, "{}", s.stage);
+        assert_eq!(s.outcome, PhaseOutcome::Finished, "{}", s.name);
         assert!(s.last_loss.is_some_and(f64::is_finite));
         assert!(s.checkpoint.is_file());
     }

@@ -42,16 +42,9 @@ pub enum Error {
     /// Reading a dataset failed.
     #[error(transparent)]
     Data(#[from] calico_data::Error),
-    /// A file could not be read or written.
-    #[error("{action} failed for {path}: {source}")]
-    Io {
-        /// What was being done.
-        action: &'static str,
-        /// The file.
-        path: PathBuf,
-        /// The underlying error.
-        source: std::io::Error,
-    },
+    /// A file could not be read or written (calico-io names the operation and the path).
+    #[error(transparent)]
+    Io(#[from] calico_io::Error),
     /// A report or plan file could not be parsed or written (JSON, TOML).
     #[error("bad report {path}: {reason}")]
     Json {
@@ -72,15 +65,3 @@ pub enum Error {
 
 /// `Result` with this crate's [`Error`].
 pub type Result<T, E = Error> = std::result::Result<T, E>;
-
-/// Maps an IO error to [`Error::Io`] naming `path`.
-pub(crate) fn io_err<'a>(
-    action: &'static str,
-    path: &'a std::path::Path,
-) -> impl FnOnce(std::io::Error) -> Error + 'a {
-    move |source| Error::Io {
-        action,
-        path: path.to_path_buf(),
-        source,
-    }
-}

@@ -20,9 +20,9 @@ use crate::harness::{
 };
 use crate::report::{
     attack_curves, attack_markdown, corrupt_markdown, corruption_curves, load_json, plot_curves, save_json,
-    write_atomic,
 };
 use crate::spoof::{AttackConfig, TraceLibrary};
+use calico_io::write_atomic;
 
 /// Files the harnesses write into a run folder.
 pub const ATTACK_JSON: &str = "attack.json";

@@ -68,7 +68,6 @@ pub mod fixture;
 pub mod harness;
 pub mod report;
 pub mod spoof;
-pub mod table;
 
 pub use corrupt::{BeamLayout, Corruption, CorruptionContext, EgoMotion, MAX_SEVERITY, Sensor};
 pub use error::{Error, Result};

@@ -2,7 +2,6 @@
 //! (Rand. Init., PRC, PRC + BEVDistill, CALICO) that `cargo xtask table --robustness` prints.
 
 use std::fmt::Write as _;
-use std::io::Write as _;
 use std::path::Path;
 use std::sync::OnceLock;
 
@@ -10,28 +9,10 @@ use plotters::prelude::*;
 use serde::Serialize;
 use serde::de::DeserializeOwned;
 
-use crate::error::{Error, Result, io_err};
-use crate::harness::{AttackReport, CeTable, CorruptionReport};
+use calico_io::{io_err, write_atomic};
 
-/// Writes `bytes` to `path` through a temporary file in the same folder and a rename.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(io_err("create folder", dir))?;
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-    {
-        let mut f = std::fs::File::create(&tmp).map_err(io_err("create", &tmp))?;
-        f.write_all(bytes).map_err(io_err("write", &tmp))?;
-        f.sync_all().map_err(io_err("sync", &tmp))?;
-    }
-    std::fs::rename(&tmp, path).map_err(io_err("rename", path))
-}
+use crate::error::{Error, Result};
+use crate::harness::{AttackReport, CeTable, CorruptionReport};
 
 /// Writes a report as pretty JSON, atomically.
 pub fn save_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
@@ -39,7 +20,7 @@ pub fn save_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
         path: path.to_path_buf(),
         reason: e.to_string(),
     })?;
-    write_atomic(path, text.as_bytes())
+    Ok(write_atomic(path, text.as_bytes())?)
 }
 
 /// Reads a report written by [`save_json`].
@@ -278,13 +259,8 @@ pub fn plot_curves(path: &Path, title: &str, axes: (&str, &str), curves: &[Curve
     // Rates and scores start at 0: keep the axis there when nothing is negative.
     let y_lo = if y0 >= 0.0 { 0.0 } else { y0 - pad };
     let text = font_available();
-    let stem = path
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{stem}.tmp-{}.png", std::process::id()));
-    {
-        let root = BitMapBackend::new(&tmp, (960, 560)).into_drawing_area();
+    calico_io::replace_atomic(path, |tmp| {
+        let root = BitMapBackend::new(tmp, (960, 560)).into_drawing_area();
         root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
         let mut b = ChartBuilder::on(&root);
         b.margin(14);
@@ -332,9 +308,8 @@ pub fn plot_curves(path: &Path, title: &str, axes: (&str, &str), curves: &[Curve
                 .draw()
                 .map_err(|e| err(e.to_string()))?;
         }
-        root.present().map_err(|e| err(e.to_string()))?;
-    }
-    std::fs::rename(&tmp, path).map_err(io_err("rename", path))
+        root.present().map_err(|e| err(e.to_string()))
+    })
 }
 
 /// ASR (%) against the budget, one curve per report.

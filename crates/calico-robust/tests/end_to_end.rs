@@ -1,6 +1,7 @@
 //! The whole harness on a real (tiny) fine-tuned model: a small synthetic world, a short LiDAR fine-tune, then
 //! the attack and a corruption sweep through the run folder, with every file written.
 
+use calico_train::RunConfig as _;
 use std::path::Path;
 
 use calico_finetune::{FinetuneConfig, RunOptions, Silent};
@@ -27,7 +28,14 @@ fn finetune(world: &Path, run: &Path, steps: u64) {
         ])
         .unwrap();
     cfg.data.root = world.to_path_buf();
-    calico_finetune::run(&cfg, run, &RunOptions::default(), &mut Silent).unwrap();
+    calico_finetune::run(
+        &cfg,
+        run,
+        &RunOptions::default(),
+        calico_finetune::Evaluation::Run,
+        &mut Silent,
+    )
+    .unwrap();
 }
 
 #[test]

@@ -27,6 +27,17 @@ pub enum Error {
         /// The encoder's message.
         reason: String,
     },
+    /// A folder meant for a generated world is not empty but holds no such world.
+    #[error("{path} is not empty but holds {what}; remove it or point the dataset root elsewhere")]
+    NotAWorld {
+        /// The folder.
+        path: PathBuf,
+        /// What it should have held.
+        what: String,
+    },
+    /// A file or folder operation failed (calico-io names the operation and the path).
+    #[error(transparent)]
+    File(#[from] calico_io::Error),
     /// The world admits no ego route (a grid with a single node).
     #[error("no ego route in the world of {location}")]
     NoRoute {

@@ -74,6 +74,7 @@
 mod error;
 
 pub mod annotate;
+mod builtin;
 pub mod camera;
 pub mod config;
 pub mod dataset;
@@ -89,6 +90,7 @@ pub mod traffic;
 pub mod waymo;
 pub mod world;
 
+pub use builtin::{WAYMO_SPLITS, ensure_world, world_exists};
 pub use config::SimConfig;
 pub use dataset::{KeyframeTruth, Summary, generate, work_units};
 pub use error::{Error, Result};

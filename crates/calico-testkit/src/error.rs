@@ -6,15 +6,8 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// A file or folder of the environment could not be read or written.
-    #[error("{op} failed for {path}: {source}")]
-    Io {
-        /// What was being done (`create folder`, `lock`, `write`, ...).
-        op: &'static str,
-        /// The file or folder.
-        path: PathBuf,
-        /// The underlying error.
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] calico_io::Error),
     /// A command (`python3 -m venv`, `pip install`, an oracle script) could not start or failed.
     #[error("`{command}` failed: {reason}")]
     Command {
@@ -37,15 +30,3 @@ pub enum Error {
 
 /// `Result` with calico-testkit's [`Error`].
 pub type Result<T, E = Error> = std::result::Result<T, E>;
-
-/// Wraps an `io::Error` with the operation and the path.
-pub(crate) fn io_err<'a>(
-    op: &'static str,
-    path: &'a std::path::Path,
-) -> impl FnOnce(std::io::Error) -> Error + 'a {
-    move |source| Error::Io {
-        op,
-        path: path.to_path_buf(),
-        source,
-    }
-}

@@ -4,7 +4,9 @@ use std::fs::{self, File};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use crate::error::{Error, Result, io_err};
+use calico_io::io_err;
+
+use crate::error::{Error, Result};
 
 /// The environment variable that turns the Python oracle tests on: `CALICO_PYTHON_TESTS=1`.
 pub const ENABLE_VAR: &str = "CALICO_PYTHON_TESTS";

@@ -13,9 +13,9 @@ use candle_nn::VarMap;
 use rand_chacha::ChaCha8Rng;
 use rand_chacha::rand_core::SeedableRng;
 
-use crate::atomic::write_atomic;
-use crate::error::{Error, Result, io_err};
+use crate::error::{Error, Result};
 use crate::optim::{AdamW, named_vars};
+use calico_io::{io_err, write_atomic};
 
 /// The exact position of a `ChaCha8Rng`, so a resumed run draws the same numbers.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -111,7 +111,7 @@ pub fn save_checkpoint(
     let bytes = safetensors::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), None)
         .map_err(|e| bad(e.to_string()))?;
     let bytes = with_sorted_metadata(bytes, &metadata).map_err(bad)?;
-    write_atomic(path, &bytes)
+    Ok(write_atomic(path, &bytes)?)
 }
 
 /// Puts `metadata` into the header of a safetensors buffer written without it, keys in sorted order.

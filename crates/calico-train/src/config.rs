@@ -6,11 +6,69 @@
 //! result is deserialised strictly again, so an unknown key (a typo) fails instead of being ignored.
 
 use std::path::Path;
+use std::str::FromStr;
 
-use serde::Serialize;
 use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
 
-use crate::error::{Error, Result, io_err};
+use calico_io::io_err;
+
+use crate::error::{Error, Result};
+
+/// The named presets of every run config (pre-training, fine-tuning).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Preset {
+    /// CPU-sized: the built-in synthetic world, small encoders; a whole default run takes minutes.
+    Tiny,
+    /// The paper's setup on nuScenes (docs/method.md §2, §4.6, §11).
+    Nuscenes,
+}
+
+impl FromStr for Preset {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "tiny" => Ok(Preset::Tiny),
+            "nuscenes" => Ok(Preset::Nuscenes),
+            _ => Err(Error::InvalidArgument(format!(
+                "unknown preset `{s}` (expected tiny or nuscenes)"
+            ))),
+        }
+    }
+}
+
+/// A strict TOML run config (`PretrainConfig`, `FinetuneConfig`, `TableConfig`): the type brings
+/// `#[serde(deny_unknown_fields)]` and [`RunConfig::validate`]; parsing, loading, printing and overrides are
+/// provided here, once.
+pub trait RunConfig: Serialize + DeserializeOwned + Sized {
+    /// The error the config's checks return (its crate's `Error`).
+    type Error: From<Error>;
+
+    /// Checks the ranges and combinations that the types alone cannot.
+    fn validate(&self) -> Result<(), Self::Error>;
+
+    /// Parses a TOML document (`origin` names it in errors) and validates it; unknown keys are refused.
+    fn from_toml_str(text: &str, origin: &Path) -> Result<Self, Self::Error> {
+        from_toml_str(text, origin, Self::validate)
+    }
+
+    /// Reads a TOML file and validates it.
+    fn load(path: &Path) -> Result<Self, Self::Error> {
+        load(path, Self::validate)
+    }
+
+    /// The config as a TOML document.
+    fn to_toml(&self) -> Result<String, Self::Error> {
+        Ok(to_toml(self)?)
+    }
+
+    /// Applies `key=value` overrides with dotted keys (`train.epochs=3`, `data.root="/data/nuscenes"`); values
+    /// are TOML, and a value that does not parse as TOML is taken as a string. The result is deserialised
+    /// strictly and validated again, so an unknown key fails.
+    fn with_overrides<S: AsRef<str>>(&self, overrides: &[S]) -> Result<Self, Self::Error> {
+        with_overrides(self, overrides, Self::validate)
+    }
+}
 
 /// Parses a TOML document into `T` (`origin` names it in errors), then runs `validate` on it.
 ///
@@ -38,7 +96,9 @@ where
     T: DeserializeOwned,
     E: From<Error>,
 {
-    let text = std::fs::read_to_string(path).map_err(io_err("read", path))?;
+    let text = std::fs::read_to_string(path)
+        .map_err(io_err("read", path))
+        .map_err(Error::from)?;
     from_toml_str(&text, path, validate)
 }
 

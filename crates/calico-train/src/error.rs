@@ -6,15 +6,8 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// A file of the run folder could not be read or written.
-    #[error("{op} failed for {path}: {source}")]
-    Io {
-        /// What was being done (`write`, `rename`, `read`, ...).
-        op: &'static str,
-        /// The file.
-        path: PathBuf,
-        /// The underlying error.
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] calico_io::Error),
     /// A tensor operation failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
@@ -42,13 +35,34 @@ pub enum Error {
         /// What is wrong with it.
         reason: String,
     },
-    /// The loss became NaN or infinite; the last good checkpoint is kept.
-    #[error("loss is not finite ({value}) at step {step}; the last good checkpoint is kept")]
+    /// The loss (or the gradient norm) became NaN or infinite: the run stops before any weight changes, and
+    /// the last good checkpoint (never a NaN one) is kept for a resume.
+    #[error(
+        "{} loss is not finite ({value}) at step {step}; the run stopped and kept the last good checkpoint ({})",
+        phase.as_deref().unwrap_or("training"),
+        checkpoint.as_deref().map_or_else(|| "none written yet".to_string(), |p| p.display().to_string())
+    )]
     NonFiniteLoss {
-        /// The optimizer step at which it happened.
+        /// The phase (a pre-training stage such as `prc`, or a fine-tune task such as `det`), once known.
+        phase: Option<String>,
+        /// The optimizer step (0-based) at which it happened.
         step: u64,
         /// The offending value.
         value: f64,
+        /// The last good checkpoint, if one was written.
+        checkpoint: Option<PathBuf>,
+    },
+    /// The run folder already holds a run and the caller did not ask to resume it.
+    #[error("run folder {path}: already holds a run; resume it or pick a new folder")]
+    RunExists {
+        /// The run folder.
+        path: PathBuf,
+    },
+    /// The config stored in a run folder is not the config the run is resumed with.
+    #[error("run folder {path}: config.toml differs from the config to resume with")]
+    ConfigDiffers {
+        /// The run folder.
+        path: PathBuf,
     },
     /// An argument is out of its documented range.
     #[error("invalid argument: {0}")]
@@ -75,15 +89,3 @@ pub enum Error {
 
 /// `Result` with calico-train's [`Error`].
 pub type Result<T, E = Error> = std::result::Result<T, E>;
-
-/// Wraps an `io::Error` with the operation and the file.
-pub(crate) fn io_err<'a>(
-    op: &'static str,
-    path: &'a std::path::Path,
-) -> impl FnOnce(std::io::Error) -> Error + 'a {
-    move |source| Error::Io {
-        op,
-        path: path.to_path_buf(),
-        source,
-    }
-}

@@ -7,14 +7,22 @@
 //!   are named tensors, so they can be saved.
 //! - [`CosineSchedule`]: linear warm-up then cosine decay.
 //! - [`save_checkpoint`] / [`LoadedCheckpoint`]: weights (`model.*`), optimizer moments (`optim.*`) and the
-//!   [`RngState`] of the run's `ChaCha8Rng` in one safetensors file, written with [`write_atomic`].
+//!   [`RngState`] of the run's `ChaCha8Rng` in one safetensors file, written atomically (calico-io).
 //! - [`MetricsLog`]: an append-only JSON-lines log that drops lines past the checkpoint on resume.
 //! - [`plot_series`]: loss curves as PNG.
 //! - [`run_steps`] with [`StepPlan`]: the step loop every trainer shares (prefetching workers that deliver
 //!   batches in step order, a [`StepRecord`] per step, `last` checkpoints at a cadence), [`backward_step`]
 //!   (NaN guard, backward, AdamW), and the data order ([`epoch_order`], [`batch_rng`], [`derive_seed`]).
 //! - [`config`]: strict TOML for any serde run config: [`config::from_toml_str`], [`config::load`],
-//!   [`config::to_toml`] and dotted `key=value` overrides ([`config::with_overrides`]).
+//!   [`config::to_toml`] and dotted `key=value` overrides ([`config::with_overrides`]); the named [`Preset`]s
+//!   and the [`DeviceSpec`] every run config takes.
+//! - The run lifecycle every trainer shares: [`OpenRun`] (create, lock, refuse or resume, write or check
+//!   `config.toml`, write `summary.json`), [`RunOptions`] / [`Existing`], the [`Observer`] of progress, and
+//!   [`Phase`]: one optimisation phase (a pre-training stage, a fine-tune) with its checkpoint metadata, exact
+//!   restore, step loop, NaN stop naming the phase and its last good checkpoint, precise BN before the `final`
+//!   checkpoint, loss plot and [`PhaseSummary`].
+//! - [`Exports`]: `<run>/encoders.json`, the pre-trained parts a run exports (prefix, checkpoint, config), so
+//!   that a fine-tune or an export loads them through the checkpoint format alone.
 //!
 //! A key design decision: resuming is exact, not approximate. Everything a step depends on (weights, both
 //! AdamW moments, the step count that drives bias correction and the schedule, and the RNG's word position)
@@ -39,21 +47,28 @@
 #![deny(missing_docs)]
 #![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
 
-mod atomic;
 mod checkpoint;
 pub mod config;
+mod device;
 mod error;
+mod exports;
+mod lifecycle;
 mod optim;
 mod order;
+mod phase;
 mod plot;
 mod run;
 mod steps;
 
-pub use atomic::write_atomic;
 pub use checkpoint::{CheckpointMeta, LoadedCheckpoint, RngState, save_checkpoint};
+pub use config::{Preset, RunConfig};
+pub use device::DeviceSpec;
 pub use error::{Error, Result};
+pub use exports::{EXPORTS_FILE, ExportedPart, Exports};
+pub use lifecycle::{Existing, Observer, OpenRun, RunKind, RunOptions, Silent, read_summary, resume};
 pub use optim::{AdamW, AdamWConfig, CosineSchedule, StepStats, named_vars};
 pub use order::{batch_rng, derive_seed, epoch_order, steps_per_epoch};
+pub use phase::{Feed, NamedFault, Phase, PhaseOutcome, PhaseState, PhaseSummary, PhaseTag};
 pub use plot::{Series, plot_series, plot_series_with_axes};
 pub use run::{MetricsLog, RunDir, lock_run_folder};
 pub use steps::{

@@ -139,8 +139,10 @@ impl AdamW {
         let grad_norm = sum_sq.sqrt();
         if !grad_norm.is_finite() {
             return Err(Error::NonFiniteLoss {
+                phase: None,
                 step: self.step,
                 value: grad_norm,
+                checkpoint: None,
             });
         }
         let clip = match self.cfg.grad_clip_norm {

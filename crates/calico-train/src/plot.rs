@@ -90,13 +90,8 @@ pub fn plot_series_with_axes(
     let pad = ((y1 - y0).abs() * 0.05).max(1e-6);
     let with_text = font_available();
     // Drawn to a temporary file and renamed, so a reader never sees half a picture.
-    let stem = path
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{stem}.tmp-{}.png", std::process::id()));
-    {
-        let root = BitMapBackend::new(&tmp, size_px).into_drawing_area();
+    calico_io::replace_atomic(path, |tmp| {
+        let root = BitMapBackend::new(tmp, size_px).into_drawing_area();
         root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
         let mut builder = ChartBuilder::on(&root);
         builder.margin(12);
@@ -140,8 +135,6 @@ pub fn plot_series_with_axes(
                 .draw()
                 .map_err(|e| err(e.to_string()))?;
         }
-        root.present().map_err(|e| err(e.to_string()))?;
-    }
-    std::fs::rename(&tmp, path).map_err(|e| err(e.to_string()))?;
-    Ok(())
+        root.present().map_err(|e| err(e.to_string()))
+    })
 }

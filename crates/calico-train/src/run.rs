@@ -14,8 +14,8 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 use serde::de::DeserializeOwned;
 
-use crate::atomic::write_atomic;
-use crate::error::{Error, Result, io_err};
+use crate::error::{Error, Result};
+use calico_io::{io_err, write_atomic};
 
 /// Takes an advisory lock on `<run_dir>/run.lock` for the life of the returned file, so two processes never
 /// train into one folder; the operating system releases it when the process ends, however it ends, so the file
@@ -35,11 +35,7 @@ pub fn lock_run_folder(run_dir: &Path, what: &'static str) -> Result<File> {
             path: run_dir.to_path_buf(),
             what,
         }),
-        Err(fs::TryLockError::Error(e)) => Err(Error::Io {
-            op: "lock",
-            path,
-            source: e,
-        }),
+        Err(fs::TryLockError::Error(e)) => Err(io_err("lock", &path)(e).into()),
     }
 }
 
@@ -85,7 +81,7 @@ impl RunDir {
             path: path.clone(),
             reason: e.to_string(),
         })?;
-        write_atomic(&path, text.as_bytes())
+        Ok(write_atomic(&path, text.as_bytes())?)
     }
 
     /// Reads the config written by [`RunDir::write_config`].
@@ -127,7 +123,7 @@ fn truncate_after_step(path: &Path, last: u64) -> Result<()> {
             kept.push('\n');
         }
     }
-    write_atomic(path, kept.as_bytes())
+    Ok(write_atomic(path, kept.as_bytes())?)
 }
 
 /// An append-only JSON-lines log; each record is flushed as it is written.
@@ -148,7 +144,7 @@ impl MetricsLog {
         self.file
             .write_all(line.as_bytes())
             .map_err(io_err("append", &self.path))?;
-        self.file.flush().map_err(io_err("flush", &self.path))
+        Ok(self.file.flush().map_err(io_err("flush", &self.path))?)
     }
 
     /// Reads every record of the log at `path`.

@@ -161,12 +161,18 @@ fn spawn_workers<'s, 'e: 's, B: Send + 'e, E: Send + 'e>(
 /// before any gradient), the backward pass and one AdamW step at `lr`. Returns the loss and the step's stats.
 pub fn backward_step(opt: &mut AdamW, loss: &Tensor, lr: f64, step: u64) -> Result<(f64, StepStats)> {
     let value = f64::from(loss.to_dtype(DType::F32)?.to_scalar::<f32>()?);
+    let non_finite = |value| Error::NonFiniteLoss {
+        phase: None,
+        step,
+        value,
+        checkpoint: None,
+    };
     if !value.is_finite() {
-        return Err(Error::NonFiniteLoss { step, value });
+        return Err(non_finite(value));
     }
     let grads = loss.backward()?;
     let stats = opt.step(&grads, lr).map_err(|e| match e {
-        Error::NonFiniteLoss { value, .. } => Error::NonFiniteLoss { step, value },
+        Error::NonFiniteLoss { value, .. } => non_finite(value),
         other => other,
     })?;
     Ok((value, stats))

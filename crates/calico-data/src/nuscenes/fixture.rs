@@ -16,7 +16,8 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::error::{Error, Result};
 use crate::nuscenes::map::{
-    DrivableArea, LineRecord, MapExpansion, MapLine, MapNode, MapPolygon, PolygonRecord,
+    CarparkArea, DrivableArea, LaneDivider, MapExpansion, MapLine, MapNode, MapPolygon, PedCrossing,
+    PolygonRecord, RoadDivider, StopLine,
 };
 use crate::nuscenes::splits::{CustomSplits, custom_splits_path};
 use crate::nuscenes::tables::write_atomic;
@@ -655,41 +656,44 @@ impl Writer<'_> {
                 });
             }
             let p = b.polygon(&rect(s, 1.0, [-2.0, 2.0], [-7.0, 7.0]), &[]);
-            b.map().ped_crossing.push(PolygonRecord {
+            b.map().ped_crossing.push(PedCrossing {
                 token: token(25, s),
                 polygon_token: p,
+                road_segment_token: None,
                 extra: extra(),
             });
             let p = b.polygon(&rect(s, 1.0, [-3.6, -2.4], [-7.0, 0.0]), &[]);
-            let mut stop = extra();
-            stop.insert("stop_line_type".into(), "STOP_SIGN".into());
-            stop.insert("ped_crossing_tokens".into(), serde_json::Value::Array(vec![]));
-            stop.insert("traffic_light_tokens".into(), serde_json::Value::Array(vec![]));
-            b.map().stop_line.push(PolygonRecord {
+            b.map().stop_line.push(StopLine {
                 token: token(26, s),
                 polygon_token: p,
-                extra: stop,
+                stop_line_type: Some("STOP_SIGN".into()),
+                ped_crossing_tokens: Vec::new(),
+                traffic_light_tokens: Vec::new(),
+                road_block_token: None,
+                extra: extra(),
             });
             let p = b.polygon(&rect(s, tm, [-10.0, 10.0], [12.0, 25.0]), &[]);
-            b.map().carpark_area.push(PolygonRecord {
+            b.map().carpark_area.push(CarparkArea {
                 token: token(27, s),
                 polygon_token: p,
+                orientation: None,
+                road_block_token: None,
                 extra: extra(),
             });
             let l = b.line(&polyline(s, tr, 0.0));
-            b.map().road_divider.push(LineRecord {
+            b.map().road_divider.push(RoadDivider {
                 token: token(28, s),
                 line_token: l,
+                road_segment_token: None,
                 extra: extra(),
             });
             for (k, lat) in [3.5, -3.5].into_iter().enumerate() {
                 let l = b.line(&polyline(s, tr, lat));
-                let mut e = extra();
-                e.insert("lane_divider_segments".into(), serde_json::Value::Array(vec![]));
-                b.map().lane_divider.push(LineRecord {
+                b.map().lane_divider.push(LaneDivider {
                     token: token(29, 2 * s + k),
                     line_token: l,
-                    extra: e,
+                    lane_divider_segments: Vec::new(),
+                    extra: extra(),
                 });
             }
         }

@@ -1,8 +1,10 @@
 //! Map expansion v1.3 (`maps/expansion/<location>.json`) and the BEVFusion BEV map-segmentation target.
 //!
-//! [`MapExpansion`] types the layers the 6 BEVFusion classes need (nodes, lines, polygons, drivable_area,
-//! ped_crossing, walkway, stop_line, carpark_area, road_divider, lane_divider) and keeps the other layers as raw
-//! JSON so a file round-trips. [`MapGeometry`] resolves the node tokens into coordinates once per location;
+//! [`MapExpansion`] types the layers of the expansion (nodes, lines, polygons, drivable_area, ped_crossing,
+//! walkway, stop_line, carpark_area, road_divider, lane_divider, road_segment, lane; fields a later map version
+//! adds are kept verbatim in each record's `extra`) and keeps the layers nothing reads (road_block,
+//! traffic_light, lane_connector, arcline_path_3, connectivity) as raw JSON, so a file round-trips; the
+//! simulator writes its maps through these types. [`MapGeometry`] resolves the node tokens into coordinates once per location;
 //! [`MapGeometry::rasterize`] reproduces `NuScenesMap.get_map_mask` as BEVFusion calls it (data-formats §3):
 //! the patch is centred on the LiDAR origin and rotated by the LiDAR yaw, geometry is clipped to the patch,
 //! polygons are filled with rounded vertices and inclusive edges and their holes cleared, lines are drawn 2 px
@@ -66,26 +68,155 @@ pub struct DrivableArea {
     pub polygon_tokens: Vec<String>,
 }
 
-/// A record of a one-polygon layer (`ped_crossing`, `walkway`, `stop_line`, `carpark_area`).
+/// A record of a one-polygon layer without fields of its own (`walkway`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PolygonRecord {
     /// Unique token.
     pub token: String,
     /// → polygon.
     pub polygon_token: String,
-    /// Layer-specific fields (`stop_line_type`, `road_block_token`, ...), kept verbatim.
+    /// Fields of a later map version, kept verbatim.
     #[serde(flatten)]
     pub extra: Map<String, Value>,
 }
 
-/// A record of a line layer (`road_divider`, `lane_divider`).
+/// A `ped_crossing` record.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct LineRecord {
+pub struct PedCrossing {
+    /// Unique token.
+    pub token: String,
+    /// → polygon.
+    pub polygon_token: String,
+    /// → road_segment (empty when none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub road_segment_token: Option<String>,
+    /// Fields of a later map version, kept verbatim.
+    #[serde(flatten)]
+    pub extra: Map<String, Value>,
+}
+
+/// A `stop_line` record.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StopLine {
+    /// Unique token.
+    pub token: String,
+    /// → polygon.
+    pub polygon_token: String,
+    /// `PED_CROSSING`, `STOP_SIGN`, `TRAFFIC_LIGHT`, ...
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stop_line_type: Option<String>,
+    /// → ped_crossing.
+    #[serde(default)]
+    pub ped_crossing_tokens: Vec<String>,
+    /// → traffic_light.
+    #[serde(default)]
+    pub traffic_light_tokens: Vec<String>,
+    /// → road_block (empty when none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub road_block_token: Option<String>,
+    /// Fields of a later map version, kept verbatim.
+    #[serde(flatten)]
+    pub extra: Map<String, Value>,
+}
+
+/// A `carpark_area` record.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CarparkArea {
+    /// Unique token.
+    pub token: String,
+    /// → polygon.
+    pub polygon_token: String,
+    /// Direction of the parking rows (rad).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub orientation: Option<f64>,
+    /// → road_block (empty when none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub road_block_token: Option<String>,
+    /// Fields of a later map version, kept verbatim.
+    #[serde(flatten)]
+    pub extra: Map<String, Value>,
+}
+
+/// A `road_segment` record.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RoadSegment {
+    /// Unique token.
+    pub token: String,
+    /// → polygon.
+    pub polygon_token: String,
+    /// Whether the segment is an intersection.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub is_intersection: Option<bool>,
+    /// → drivable_area.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub drivable_area_token: Option<String>,
+    /// Fields of a later map version, kept verbatim.
+    #[serde(flatten)]
+    pub extra: Map<String, Value>,
+}
+
+/// One node of a lane divider and the paint of the segment that starts there.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DividerSegment {
+    /// → node.
+    pub node_token: String,
+    /// `DOUBLE_DASHED_WHITE`, `SINGLE_SOLID_WHITE`, ...
+    pub segment_type: String,
+}
+
+/// A `lane` record.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Lane {
+    /// Unique token.
+    pub token: String,
+    /// → polygon.
+    pub polygon_token: String,
+    /// `CAR`, `BIKE`, ...
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lane_type: Option<String>,
+    /// → line where the lane starts (empty when none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub from_edge_line_token: Option<String>,
+    /// → line where the lane ends (empty when none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub to_edge_line_token: Option<String>,
+    /// The divider on the lane's left.
+    #[serde(default)]
+    pub left_lane_divider_segments: Vec<DividerSegment>,
+    /// The divider on the lane's right.
+    #[serde(default)]
+    pub right_lane_divider_segments: Vec<DividerSegment>,
+    /// Fields of a later map version, kept verbatim.
+    #[serde(flatten)]
+    pub extra: Map<String, Value>,
+}
+
+/// A `road_divider` record.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RoadDivider {
     /// Unique token.
     pub token: String,
     /// → line.
     pub line_token: String,
-    /// Layer-specific fields (`road_segment_token`, `lane_divider_segments`), kept verbatim.
+    /// → road_segment.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub road_segment_token: Option<String>,
+    /// Fields of a later map version, kept verbatim.
+    #[serde(flatten)]
+    pub extra: Map<String, Value>,
+}
+
+/// A `lane_divider` record.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LaneDivider {
+    /// Unique token.
+    pub token: String,
+    /// → line.
+    pub line_token: String,
+    /// The paint along the divider, node by node.
+    #[serde(default)]
+    pub lane_divider_segments: Vec<DividerSegment>,
+    /// Fields of a later map version, kept verbatim.
     #[serde(flatten)]
     pub extra: Map<String, Value>,
 }
@@ -107,26 +238,26 @@ pub struct MapExpansion {
     /// Drivable area.
     pub drivable_area: Vec<DrivableArea>,
     /// Pedestrian crossings.
-    pub ped_crossing: Vec<PolygonRecord>,
+    pub ped_crossing: Vec<PedCrossing>,
     /// Walkways.
     pub walkway: Vec<PolygonRecord>,
     /// Stop lines (polygons).
-    pub stop_line: Vec<PolygonRecord>,
+    pub stop_line: Vec<StopLine>,
     /// Car parks.
-    pub carpark_area: Vec<PolygonRecord>,
+    pub carpark_area: Vec<CarparkArea>,
     /// Road dividers.
-    pub road_divider: Vec<LineRecord>,
+    pub road_divider: Vec<RoadDivider>,
     /// Lane dividers.
-    pub lane_divider: Vec<LineRecord>,
-    /// Unused by the BEV target; kept verbatim.
+    pub lane_divider: Vec<LaneDivider>,
+    /// Road segments (unused by the BEV target).
     #[serde(default)]
-    pub road_segment: Vec<Value>,
+    pub road_segment: Vec<RoadSegment>,
     /// Unused; kept verbatim.
     #[serde(default)]
     pub road_block: Vec<Value>,
-    /// Unused; kept verbatim.
+    /// Lanes (unused by the BEV target).
     #[serde(default)]
-    pub lane: Vec<Value>,
+    pub lane: Vec<Lane>,
     /// Unused; kept verbatim.
     #[serde(default)]
     pub traffic_light: Vec<Value>,
@@ -290,21 +421,26 @@ impl MapExpansion {
                 geom.polygons[0].push(polygon(tok)?);
             }
         }
-        let layers = [
-            &self.ped_crossing,
-            &self.walkway,
-            &self.stop_line,
-            &self.carpark_area,
+        let layers: [Vec<&str>; 4] = [
+            self.ped_crossing
+                .iter()
+                .map(|r| r.polygon_token.as_str())
+                .collect(),
+            self.walkway.iter().map(|r| r.polygon_token.as_str()).collect(),
+            self.stop_line.iter().map(|r| r.polygon_token.as_str()).collect(),
+            self.carpark_area
+                .iter()
+                .map(|r| r.polygon_token.as_str())
+                .collect(),
         ];
         for (k, layer) in layers.into_iter().enumerate() {
-            for rec in layer {
-                geom.polygons[k + 1].push(polygon(&rec.polygon_token)?);
+            for tok in layer {
+                geom.polygons[k + 1].push(polygon(tok)?);
             }
         }
-        for rec in self.road_divider.iter().chain(&self.lane_divider) {
-            let line = lines
-                .get(rec.line_token.as_str())
-                .ok_or_else(|| dangling("line", &rec.line_token))?;
+        let dividers = self.road_divider.iter().map(|r| r.line_token.as_str());
+        for tok in dividers.chain(self.lane_divider.iter().map(|r| r.line_token.as_str())) {
+            let line = lines.get(tok).ok_or_else(|| dangling("line", tok))?;
             geom.dividers.push(ring(&line.node_tokens)?);
         }
         Ok(geom)

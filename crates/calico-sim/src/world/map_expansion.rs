@@ -4,11 +4,14 @@
 //! Geometry records (`node`, `line`, `polygon`) are not shared between layers: every polygon and line owns
 //! its nodes. Polygons are counter-clockwise; interior walkways are rings with one hole.
 
-use std::collections::BTreeMap;
 use std::path::Path;
 
+use calico_data::nuscenes::map::{
+    CarparkArea, DividerSegment, DrivableArea, Lane, LaneDivider, MapExpansion, MapHole, MapLine, MapNode,
+    MapPolygon, PedCrossing, PolygonRecord, RoadDivider, RoadSegment, StopLine,
+};
 use rayon::prelude::*;
-use serde::Serialize;
+use serde_json::Map;
 
 use crate::error::{Error, Result};
 use crate::rng::{Domain, token};
@@ -16,87 +19,6 @@ use crate::world::layout::{Axis, CROSSING_GAP_M, Rect, RoadGrid, STOP_LINE_DEPTH
 
 /// Resolution of the semantic-prior PNG (m per pixel), as the devkit's `MapMask` assumes.
 pub const PRIOR_RESOLUTION_M: f32 = 0.1;
-
-/// `node`: a point in global metres.
-#[derive(Debug, Clone, Serialize)]
-pub struct Node {
-    /// Token.
-    pub token: String,
-    /// Global x (m).
-    pub x: f64,
-    /// Global y (m).
-    pub y: f64,
-}
-
-/// `line`: a polyline of nodes.
-#[derive(Debug, Clone, Serialize)]
-pub struct Line {
-    /// Token.
-    pub token: String,
-    /// Node tokens in order.
-    pub node_tokens: Vec<String>,
-}
-
-/// A polygon hole.
-#[derive(Debug, Clone, Serialize)]
-pub struct Hole {
-    /// Node tokens of the hole ring.
-    pub node_tokens: Vec<String>,
-}
-
-/// `polygon`: exterior ring plus holes.
-#[derive(Debug, Clone, Serialize)]
-pub struct Polygon {
-    /// Token.
-    pub token: String,
-    /// Exterior ring node tokens (counter-clockwise, not closed).
-    pub exterior_node_tokens: Vec<String>,
-    /// Holes.
-    pub holes: Vec<Hole>,
-}
-
-/// The map expansion JSON of one location, with the keys `NuScenesMap` reads.
-#[derive(Debug, Clone, Serialize)]
-pub struct MapExpansion {
-    /// `"1.3"`.
-    pub version: String,
-    /// Map extent `[x, y]` (m).
-    pub canvas_edge: [f64; 2],
-    /// Polygons.
-    pub polygon: Vec<Polygon>,
-    /// Lines.
-    pub line: Vec<Line>,
-    /// Nodes.
-    pub node: Vec<Node>,
-    /// `drivable_area`: `{token, polygon_tokens}`.
-    pub drivable_area: Vec<serde_json::Value>,
-    /// `road_segment`: `{token, polygon_token, is_intersection, drivable_area_token}`.
-    pub road_segment: Vec<serde_json::Value>,
-    /// `road_block` (empty).
-    pub road_block: Vec<serde_json::Value>,
-    /// `lane`.
-    pub lane: Vec<serde_json::Value>,
-    /// `ped_crossing`.
-    pub ped_crossing: Vec<serde_json::Value>,
-    /// `walkway`.
-    pub walkway: Vec<serde_json::Value>,
-    /// `stop_line`.
-    pub stop_line: Vec<serde_json::Value>,
-    /// `carpark_area`.
-    pub carpark_area: Vec<serde_json::Value>,
-    /// `road_divider`.
-    pub road_divider: Vec<serde_json::Value>,
-    /// `lane_divider`.
-    pub lane_divider: Vec<serde_json::Value>,
-    /// `traffic_light` (empty).
-    pub traffic_light: Vec<serde_json::Value>,
-    /// `arcline_path_3` (empty dict).
-    pub arcline_path_3: BTreeMap<String, serde_json::Value>,
-    /// `connectivity` (empty dict).
-    pub connectivity: BTreeMap<String, serde_json::Value>,
-    /// `lane_connector` (empty).
-    pub lane_connector: Vec<serde_json::Value>,
-}
 
 struct Builder {
     seed: u64,
@@ -115,7 +37,7 @@ impl Builder {
         pts.iter()
             .map(|p| {
                 let t = self.tok();
-                self.map.node.push(Node {
+                self.map.node.push(MapNode {
                     token: t.clone(),
                     x: f64::from(p[0]),
                     y: f64::from(p[1]),
@@ -129,12 +51,12 @@ impl Builder {
         let exterior_node_tokens = self.nodes(exterior);
         let holes = holes
             .iter()
-            .map(|h| Hole {
+            .map(|h| MapHole {
                 node_tokens: self.nodes(h),
             })
             .collect();
         let t = self.tok();
-        self.map.polygon.push(Polygon {
+        self.map.polygon.push(MapPolygon {
             token: t.clone(),
             exterior_node_tokens,
             holes,
@@ -149,7 +71,7 @@ impl Builder {
     fn line(&mut self, pts: &[[f32; 2]]) -> (String, Vec<String>) {
         let node_tokens = self.nodes(pts);
         let t = self.tok();
-        self.map.line.push(Line {
+        self.map.line.push(MapLine {
             token: t.clone(),
             node_tokens: node_tokens.clone(),
         });
@@ -193,8 +115,8 @@ pub fn build_map_expansion(grid: &RoadGrid, seed: u64, location_index: usize) ->
         road_divider: Vec::new(),
         lane_divider: Vec::new(),
         traffic_light: Vec::new(),
-        arcline_path_3: BTreeMap::new(),
-        connectivity: BTreeMap::new(),
+        arcline_path_3: Map::new(),
+        connectivity: Map::new(),
         lane_connector: Vec::new(),
     };
     let mut b = Builder {
@@ -239,13 +161,18 @@ pub fn build_map_expansion(grid: &RoadGrid, seed: u64, location_index: usize) ->
         } else {
             std::f64::consts::FRAC_PI_2
         };
-        b.map.carpark_area.push(serde_json::json!({
-            "token": t, "polygon_token": p, "orientation": orientation, "road_block_token": ""
-        }));
+        b.map.carpark_area.push(CarparkArea {
+            token: t,
+            polygon_token: p,
+            orientation: Some(orientation),
+            road_block_token: Some(String::new()),
+            extra: Map::new(),
+        });
     }
-    b.map
-        .drivable_area
-        .push(serde_json::json!({"token": drivable_token, "polygon_tokens": drivable_polys}));
+    b.map.drivable_area.push(DrivableArea {
+        token: drivable_token,
+        polygon_tokens: drivable_polys,
+    });
     b.map
 }
 
@@ -278,18 +205,28 @@ fn roads_of(
         let seg_poly = b.rect(&road_rect(axis, center, a0, a1, -hw, hw));
         drivable_polys.push(seg_poly.clone());
         let seg = b.tok();
-        b.map.road_segment.push(serde_json::json!({
-            "token": seg, "polygon_token": seg_poly, "is_intersection": false, "drivable_area_token": drivable
-        }));
+        b.map.road_segment.push(RoadSegment {
+            token: seg.clone(),
+            polygon_token: seg_poly,
+            is_intersection: Some(false),
+            drivable_area_token: Some(drivable.to_string()),
+            extra: Map::new(),
+        });
         for k in 0..grid.lanes {
             for side in [-1.0f32, 1.0] {
                 let (c0, c1) = (side * k as f32 * lw, side * (k + 1) as f32 * lw);
                 let p = b.rect(&road_rect(axis, center, a0, a1, c0.min(c1), c0.max(c1)));
                 let t = b.tok();
-                b.map.lane.push(serde_json::json!({
-                    "token": t, "polygon_token": p, "lane_type": "CAR", "from_edge_line_token": "",
-                    "to_edge_line_token": "", "left_lane_divider_segments": [], "right_lane_divider_segments": []
-                }));
+                b.map.lane.push(Lane {
+                    token: t,
+                    polygon_token: p,
+                    lane_type: Some("CAR".into()),
+                    from_edge_line_token: Some(String::new()),
+                    to_edge_line_token: Some(String::new()),
+                    left_lane_divider_segments: Vec::new(),
+                    right_lane_divider_segments: Vec::new(),
+                    extra: Map::new(),
+                });
             }
         }
         let m0 = if node0 { a0 + ext } else { a0 };
@@ -299,21 +236,30 @@ fn roads_of(
         }
         let (line, _) = b.line(&[to_xy(axis, center, m0, 0.0), to_xy(axis, center, m1, 0.0)]);
         let t = b.tok();
-        b.map
-            .road_divider
-            .push(serde_json::json!({"token": t, "line_token": line, "road_segment_token": seg}));
+        b.map.road_divider.push(RoadDivider {
+            token: t,
+            line_token: line,
+            road_segment_token: Some(seg.clone()),
+            extra: Map::new(),
+        });
         for k in 1..grid.lanes {
             for side in [-1.0f32, 1.0] {
                 let c = side * k as f32 * lw;
                 let (line, nodes) = b.line(&[to_xy(axis, center, m0, c), to_xy(axis, center, m1, c)]);
-                let segs: Vec<serde_json::Value> = nodes
+                let segs: Vec<DividerSegment> = nodes
                     .iter()
-                    .map(|n| serde_json::json!({"node_token": n, "segment_type": "DOUBLE_DASHED_WHITE"}))
+                    .map(|n| DividerSegment {
+                        node_token: n.clone(),
+                        segment_type: "DOUBLE_DASHED_WHITE".into(),
+                    })
                     .collect();
                 let t = b.tok();
-                b.map.lane_divider.push(serde_json::json!({
-                    "token": t, "line_token": line, "lane_divider_segments": segs
-                }));
+                b.map.lane_divider.push(LaneDivider {
+                    token: t,
+                    line_token: line,
+                    lane_divider_segments: segs,
+                    extra: Map::new(),
+                });
             }
         }
     }
@@ -335,9 +281,13 @@ fn node_features(
     });
     drivable_polys.push(sq.clone());
     let seg = b.tok();
-    b.map.road_segment.push(serde_json::json!({
-        "token": seg, "polygon_token": sq, "is_intersection": true, "drivable_area_token": drivable
-    }));
+    b.map.road_segment.push(RoadSegment {
+        token: seg,
+        polygon_token: sq,
+        is_intersection: Some(true),
+        drivable_area_token: Some(drivable.to_string()),
+        extra: Map::new(),
+    });
     let c0 = hw + CROSSING_GAP_M;
     let c1 = c0 + grid.crossing_m;
     let s0 = c1 + STOP_LINE_GAP_M;
@@ -347,9 +297,12 @@ fn node_features(
             let (a0, a1) = (node_along + s * c0, node_along + s * c1);
             let cross_poly = b.rect(&road_rect(axis, center, a0.min(a1), a0.max(a1), -hw, hw));
             let crossing = b.tok();
-            b.map.ped_crossing.push(serde_json::json!({
-                "token": crossing, "polygon_token": cross_poly, "road_segment_token": ""
-            }));
+            b.map.ped_crossing.push(PedCrossing {
+                token: crossing.clone(),
+                polygon_token: cross_poly,
+                road_segment_token: Some(String::new()),
+                extra: Map::new(),
+            });
             // Incoming half: for roads along x the half on the side of `s`, for roads along y the other.
             let half = if axis == Axis::AlongX { s } else { -s };
             let (b0, b1) = (node_along + s * s0, node_along + s * s1);
@@ -362,10 +315,15 @@ fn node_features(
                 (half * hw).max(0.0),
             ));
             let t = b.tok();
-            b.map.stop_line.push(serde_json::json!({
-                "token": t, "polygon_token": stop_poly, "stop_line_type": "PED_CROSSING",
-                "ped_crossing_tokens": [crossing], "traffic_light_tokens": [], "road_block_token": ""
-            }));
+            b.map.stop_line.push(StopLine {
+                token: t,
+                polygon_token: stop_poly,
+                stop_line_type: Some("PED_CROSSING".into()),
+                ped_crossing_tokens: vec![crossing],
+                traffic_light_tokens: Vec::new(),
+                road_block_token: Some(String::new()),
+                extra: Map::new(),
+            });
         }
     }
 }
@@ -426,9 +384,11 @@ fn walkways_of(b: &mut Builder, grid: &RoadGrid, cell: &Rect) {
     }
     for p in polys {
         let t = b.tok();
-        b.map
-            .walkway
-            .push(serde_json::json!({"token": t, "polygon_token": p}));
+        b.map.walkway.push(PolygonRecord {
+            token: t,
+            polygon_token: p,
+            extra: Map::new(),
+        });
     }
 }
 

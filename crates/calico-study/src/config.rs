@@ -1,32 +1,18 @@
-//! The label-efficiency table (the paper's Table 1 in miniature) on the synthetic world: every pre-training
-//! method once, then a fine-tune of every row × label fraction × seed for detection and segmentation, and the
-//! mean ± spread of NDS, mAP and mIoU over the seeds.
-//!
-//! Layout of the table folder (every step is cached: a finished world, pre-training stage or cell is never
-//! recomputed, an interrupted one resumes from its last checkpoint):
-//!
-//! ```text
-//! <out>/table.toml                    the resolved TableConfig (checked on reuse)
-//! <out>/world-train, <out>/world-val  the two generated datasets (pre-training never sees the val world)
-//! <out>/pretrain/<method>/            one calico-pretrain run per method
-//! <out>/cells/<row>-<task>-f<fraction>-s<seed>/   one fine-tune run folder per cell
-//! <out>/table.md, table.json, table.png, table_miou.png   rewritten after every cell
-//! ```
+//! The label-efficiency table's config: its rows (an initialisation and the modality fine-tuned), its
+//! synthetic worlds, the encoder geometry shared by its pre-training and fine-tuning, and the config of every
+//! pre-training run and every cell.
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
+use calico_finetune::{FinetuneConfig, Preset, Task};
 use calico_models::config::{DetectionHeadKind, Modality};
 use calico_models::lidar::OutGrid;
-use calico_pretrain::{Method, PretrainConfig, Stage};
+use calico_pretrain::{Method, PretrainConfig};
 use calico_sim::config::CarPaint;
+use calico_train::RunConfig as _;
 use serde::{Deserialize, Serialize};
 
-use crate::config::{FinetuneConfig, Preset, Task};
-use crate::error::{Error, Result, io_err};
-use crate::predict::EvalOutcome;
-use crate::table_report::{CellResult, write_reports};
-use crate::train::{Observer, RunOptions};
+use crate::error::{Error, Result};
 
 /// A row of the table: an initialisation and the modality fine-tuned.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -287,7 +273,7 @@ impl TableConfig {
             seeds: vec![0, 1, 2],
             rows: Row::ALL.to_vec(),
             tasks: vec![Task::Detection, Task::Segmentation],
-            det_head: crate::config::TINY_DETECTION_HEAD,
+            det_head: calico_finetune::TINY_DETECTION_HEAD,
         }
     }
 
@@ -327,38 +313,30 @@ impl TableConfig {
         }
     }
 
-    /// Parses and checks a TOML document.
-    pub fn from_toml_str(text: &str, origin: &Path) -> Result<Self> {
-        calico_train::config::from_toml_str(text, origin, Self::validate)
+    /// The simulator config of the training world: one val scene only (the sim always keeps one), so 1/f
+    /// scenes of `synth_train` exist.
+    pub fn train_world(&self) -> calico_sim::SimConfig {
+        self.world_sim(
+            self.world.train_scenes,
+            self.world.train_scenes + 1,
+            self.world.seed,
+        )
     }
 
-    /// The config as TOML.
-    pub fn to_toml(&self) -> Result<String> {
-        Ok(calico_train::config::to_toml(self)?)
+    /// The simulator config of the evaluation world (another town: seed + 1; every scene in `synth_val`).
+    pub fn val_world(&self) -> calico_sim::SimConfig {
+        self.world_sim(self.world.val_scenes, 1, self.world.seed + 1)
     }
 
-    /// Checks ranges.
-    pub fn validate(&self) -> Result<()> {
-        let w = &self.world;
-        if w.train_scenes < 2 || w.val_scenes == 0 || w.keyframes_per_scene == 0 {
-            return Err(Error::InvalidArgument(
-                "table world: at least 2 train scenes, 1 val scene and 1 keyframe per scene".into(),
-            ));
-        }
-        if let Some(r) = w.lidar_range_10pct_m
-            && !(r > 1.0 && r <= 1000.0)
-        {
-            return Err(Error::InvalidArgument(
-                "table world: lidar_range_10pct_m must be in (1, 1000] m".into(),
-            ));
-        }
-        if self.fractions.iter().any(|f| !(*f > 0.0 && *f <= 1.0)) || self.fractions.is_empty() {
-            return Err(Error::InvalidArgument("table fractions must be in (0, 1]".into()));
-        }
-        if self.seeds.is_empty() || self.rows.is_empty() || self.tasks.is_empty() {
-            return Err(Error::InvalidArgument("table needs seeds, rows and tasks".into()));
-        }
-        Ok(())
+    fn world_sim(&self, scenes: usize, val_every: usize, seed: u64) -> calico_sim::SimConfig {
+        let mut sim = calico_sim::SimConfig::tiny();
+        sim.scenes = scenes;
+        sim.keyframes_per_scene = self.world.keyframes_per_scene;
+        sim.val_every = val_every;
+        sim.seed = seed;
+        sim.lidar.detection_range_10pct_m = self.world.lidar_range_10pct_m;
+        sim.traffic.car_paint = self.world.car_paint;
+        sim
     }
 
     /// The pre-training methods the rows need, in run order (CALICO first: PRC + BEVDistill reuses its PRC
@@ -445,227 +423,112 @@ pub fn cell_dir(out: &Path, row: Row, task: Task, fraction: f64, seed: u64) -> P
         .join(format!("{}-{}-f{fraction}-s{seed}", row.name(), task.name()))
 }
 
-/// Progress of a table run.
-pub trait TableObserver: Observer {
-    /// A phase starts (`world`, `pretrain <method>`, `cell i/n ...`).
-    fn phase(&mut self, _text: &str) {}
-}
+impl calico_train::RunConfig for TableConfig {
+    type Error = Error;
 
-/// What a table run did.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct TableSummary {
-    /// The table folder.
-    pub out: PathBuf,
-    /// Cells evaluated (now or before).
-    pub cells: Vec<CellResult>,
-    /// Wall time of this invocation, seconds.
-    pub wall_s: f64,
-    /// Seconds spent generating worlds, pre-training, fine-tuning (training + evaluation) in this invocation.
-    pub world_s: f64,
-    /// Pre-training seconds.
-    pub pretrain_s: f64,
-    /// Fine-tuning seconds (cells computed now).
-    pub finetune_s: f64,
-}
-
-/// Runs (or continues) the whole table in `out`.
-pub fn run_table(cfg: &TableConfig, out: &Path, observer: &mut dyn TableObserver) -> Result<TableSummary> {
-    cfg.validate()?;
-    let t0 = Instant::now();
-    std::fs::create_dir_all(out).map_err(io_err("create folder", out))?;
-    let cfg_path = out.join("table.toml");
-    if cfg_path.exists() {
-        let text = std::fs::read_to_string(&cfg_path).map_err(io_err("read", &cfg_path))?;
-        let stored = TableConfig::from_toml_str(&text, &cfg_path)?;
-        if !stored.shares_runs_with(cfg) {
-            return Err(Error::Run {
-                path: out.to_path_buf(),
-                reason: "table.toml differs from this table's config in the world, the pre-training, the \
-                         fine-tune overrides or the head; pick another --out"
-                    .into(),
-            });
+    /// Checks ranges.
+    fn validate(&self) -> Result<()> {
+        let w = &self.world;
+        if w.train_scenes < 2 || w.val_scenes == 0 || w.keyframes_per_scene == 0 {
+            return Err(Error::InvalidArgument(
+                "table world: at least 2 train scenes, 1 val scene and 1 keyframe per scene".into(),
+            ));
         }
-        if &stored != cfg {
-            // Same shared runs, another set of cells (more seeds, rows, fractions or tasks): the table grows.
-            calico_train::write_atomic(&cfg_path, cfg.to_toml()?.as_bytes())?;
+        if let Some(r) = w.lidar_range_10pct_m
+            && !(r > 1.0 && r <= 1000.0)
+        {
+            return Err(Error::InvalidArgument(
+                "table world: lidar_range_10pct_m must be in (1, 1000] m".into(),
+            ));
         }
-    } else {
-        calico_train::write_atomic(&cfg_path, cfg.to_toml()?.as_bytes())?;
+        if self.fractions.iter().any(|f| !(*f > 0.0 && *f <= 1.0)) || self.fractions.is_empty() {
+            return Err(Error::InvalidArgument("table fractions must be in (0, 1]".into()));
+        }
+        if self.seeds.is_empty() || self.rows.is_empty() || self.tasks.is_empty() {
+            return Err(Error::InvalidArgument("table needs seeds, rows and tasks".into()));
+        }
+        Ok(())
     }
-    let t = Instant::now();
-    observer.phase("synthetic worlds");
-    ensure_worlds(cfg, out, observer)?;
-    let world_s = t.elapsed().as_secs_f64();
-    let t = Instant::now();
-    for m in cfg.methods() {
-        observer.phase(&format!("pre-training {}", m.name()));
-        pretrain(cfg, m, out)?;
-    }
-    let pretrain_s = t.elapsed().as_secs_f64();
-    let t = Instant::now();
-    let cells = cfg.cells();
-    let mut results: Vec<CellResult> = Vec::new();
-    for (i, &(row, task, fraction, seed)) in cells.iter().enumerate() {
-        observer.phase(&format!(
-            "cell {}/{}: {} {} f{fraction} s{seed}",
-            i + 1,
-            cells.len(),
-            row.label(),
-            task.name()
-        ));
-        let r = run_cell(cfg, out, row, task, fraction, seed, observer)?;
-        results.push(r);
-        write_reports(cfg, out, &results)?;
-    }
-    Ok(TableSummary {
-        out: out.to_path_buf(),
-        cells: results,
-        wall_s: t0.elapsed().as_secs_f64(),
-        world_s,
-        pretrain_s,
-        finetune_s: t.elapsed().as_secs_f64(),
-    })
 }
 
-fn ensure_worlds(cfg: &TableConfig, out: &Path, observer: &mut dyn TableObserver) -> Result<()> {
-    let w = &cfg.world;
-    // Train world: one val scene only (the sim always keeps one), so 1/f scenes of `synth_train` exist.
-    for (name, scenes, val_every, seed) in [
-        ("world-train", w.train_scenes, w.train_scenes + 1, w.seed),
-        ("world-val", w.val_scenes, 1, w.seed + 1),
-    ] {
-        let root = out.join(name);
-        if root.join("v1.0-trainval").join("sample.json").is_file() {
-            continue;
-        }
-        let mut sim = calico_sim::SimConfig::tiny();
-        sim.scenes = scenes;
-        sim.keyframes_per_scene = w.keyframes_per_scene;
-        sim.val_every = val_every;
-        sim.seed = seed;
-        sim.lidar.detection_range_10pct_m = w.lidar_range_10pct_m;
-        sim.traffic.car_paint = w.car_paint;
-        let t = Instant::now();
-        let tmp = out.join(format!(".{name}.tmp-{}", std::process::id()));
-        if tmp.exists() {
-            std::fs::remove_dir_all(&tmp).map_err(io_err("remove", &tmp))?;
-        }
-        calico_sim::generate(&sim, &tmp, &|_| {})?;
-        std::fs::rename(&tmp, &root).map_err(io_err("rename", &root))?;
-        observer.message(&format!(
-            "wrote {} ({scenes} scenes x {} keyframes) in {:.1} s",
-            root.display(),
-            w.keyframes_per_scene,
-            t.elapsed().as_secs_f64()
-        ));
-    }
-    Ok(())
-}
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use calico_finetune::tiny_model;
 
-/// Runs (or resumes, or finds finished) the pre-training of `method`. PRC and PRC + BEVDistill start from a
-/// copy of the CALICO run's PRC stage: that stage depends only on the seed, the data and the PRC settings,
-/// which the runs share, so the copy is exactly what the run would compute.
-fn pretrain(cfg: &TableConfig, method: Method, out: &Path) -> Result<()> {
-    let pcfg = cfg.pretrain_config(method, out)?;
-    let dir = out.join("pretrain").join(method.name());
-    let finished = method
-        .stages()
-        .iter()
-        .all(|&s| crate::model::stage_checkpoint(&dir, s).is_file());
-    if finished {
-        return Ok(());
-    }
-    if matches!(method, Method::Prc | Method::PrcBevDistill) {
-        let src = out
-            .join("pretrain")
-            .join(Method::Calico.name())
-            .join(Stage::Prc.name());
-        let dst = dir.join(Stage::Prc.name());
-        if src.join("checkpoints").join("final.safetensors").is_file() && !dst.exists() {
-            copy_stage(&src, &dst)?;
+    #[test]
+    fn switching_a_table_cell_to_camera_only_keeps_its_bev_geometry() {
+        let table = TableConfig::tiny();
+        let out = Path::new("runs/t");
+        for task in [Task::Detection, Task::Segmentation] {
+            let cell = table.finetune_config(out, Row::Calico, task, 0.05, 0).unwrap();
+            let mut cam = cell.clone();
+            cam.set_task_modality(Preset::Tiny, task, Modality::Camera)
+                .unwrap();
+            assert_eq!(cam.modality(), Modality::Camera);
+            assert!(cam.model.lidar.is_none() && cam.model.fuser.is_none());
+            assert_eq!(cam.model.camera, cell.model.camera);
+            assert_eq!(
+                cam.model.heads.map.as_ref().map(|m| &m.output_grid),
+                cell.model.heads.map.as_ref().map(|m| &m.output_grid)
+            );
+            // The table's own camera row is the same model.
+            let row = table.finetune_config(out, Row::RadCamera, task, 0.05, 0).unwrap();
+            assert_eq!(cam.model, row.model);
+            // Back to fusion: the camera stays, the LiDAR encoder (absent in the camera config) is the preset's.
+            let mut back = cam.clone();
+            back.set_task_modality(Preset::Tiny, task, Modality::Fusion)
+                .unwrap();
+            assert_eq!(back.model.camera, cell.model.camera);
+            let preset = FinetuneConfig::preset(Preset::Tiny, task, Modality::Fusion).unwrap();
+            assert_eq!(back.model.lidar, preset.model.lidar);
+            assert_ne!(back.model.lidar, cell.model.lidar);
         }
+        // A preset is never changed by the config it starts from.
+        let p = FinetuneConfig::preset(Preset::Tiny, Task::Detection, Modality::Camera).unwrap();
+        assert_eq!(p.model, tiny_model(Task::Detection, Modality::Camera).unwrap());
     }
-    let options = calico_pretrain::RunOptions {
-        resume: true,
-        ..Default::default()
-    };
-    calico_pretrain::run(&pcfg, &dir, &options, &mut calico_pretrain::Silent)?;
-    Ok(())
-}
 
-fn copy_stage(src: &Path, dst: &Path) -> Result<()> {
-    std::fs::create_dir_all(dst.join("checkpoints")).map_err(io_err("create folder", dst))?;
-    for rel in ["metrics.jsonl", "loss.png", "checkpoints/final.safetensors"] {
-        let (a, b) = (src.join(rel), dst.join(rel));
-        if a.is_file() {
-            let bytes = std::fs::read(&a).map_err(io_err("read", &a))?;
-            calico_train::write_atomic(&b, &bytes)?;
+    #[test]
+    fn a_table_can_change_the_camera_image_size_in_both_stages() {
+        let mut table = TableConfig::tiny();
+        let out = Path::new("runs/t");
+        table.pretrain_overrides.extend(
+            [
+                "data.image.final_size_wh_px=[352, 128]",
+                "camera.vtransform.image_size_hw_px=[128, 352]",
+                "camera.vtransform.feature_size_hw=[16, 44]",
+            ]
+            .map(String::from),
+        );
+        // Only the pre-training side: the fine-tune images still have the preset's size, a clear error.
+        let err = table
+            .finetune_config(out, Row::Calico, Task::Detection, 0.05, 0)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("final_size_wh_px must equal the camera's image size"),
+            "{err}"
+        );
+        table.finetune_overrides.extend(
+            [
+                "data.image_train.final_size_wh_px=[352, 128]",
+                "data.image_test.final_size_wh_px=[352, 128]",
+            ]
+            .map(String::from),
+        );
+        for row in [Row::Calico, Row::RadCamera, Row::RandFusion] {
+            let cell = table.finetune_config(out, row, Task::Detection, 0.05, 0).unwrap();
+            let cam = cell.model.camera.as_ref().unwrap();
+            assert_eq!(cam.vtransform.image_size_hw_px, [128, 352]);
+            assert_eq!(cell.data.image_test.final_size_wh_px, [352, 128]);
         }
+        // A fine-tune override that breaks the config still fails, at the end.
+        table.finetune_overrides.push("train.batch_size=0".into());
+        assert!(
+            table
+                .finetune_config(out, Row::Calico, Task::Detection, 0.05, 0)
+                .is_err()
+        );
     }
-    Ok(())
-}
-
-#[allow(clippy::too_many_arguments)]
-fn run_cell(
-    cfg: &TableConfig,
-    out: &Path,
-    row: Row,
-    task: Task,
-    fraction: f64,
-    seed: u64,
-    observer: &mut dyn TableObserver,
-) -> Result<CellResult> {
-    let dir = cell_dir(out, row, task, fraction, seed);
-    let fcfg = cfg.finetune_config(out, row, task, fraction, seed)?;
-    if let Some(r) = CellResult::read(&dir, row, task, fraction, seed)? {
-        // A finished cell counts only if it ran this table's config (the presets may have changed since).
-        if !same_run(&FinetuneConfig::load(&dir.join("config.toml"))?, &fcfg) {
-            return Err(Error::Run {
-                path: dir,
-                reason: "holds a finished cell whose config.toml differs from this table's (the presets \
-                         changed since it ran); move the cell away or pick another --out"
-                    .into(),
-            });
-        }
-        return Ok(r);
-    }
-    let options = RunOptions {
-        resume: true,
-        ..Default::default()
-    };
-    let s = crate::train::run(&fcfg, &dir, &options, observer)?;
-    let metrics = s.metrics.ok_or_else(|| Error::Run {
-        path: dir.clone(),
-        reason: "finished without metrics".into(),
-    })?;
-    Ok(CellResult::new(
-        row,
-        task,
-        fraction,
-        seed,
-        &metrics,
-        s.train_wall_s,
-        s.eval_wall_s,
-        s.last_loss,
-    ))
-}
-
-/// Whether two fine-tune configs describe the same run: equal once their dataset and pre-training paths are
-/// resolved (a cell fine-tuned with `--config` records absolute paths, the table relative ones).
-fn same_run(a: &FinetuneConfig, b: &FinetuneConfig) -> bool {
-    let resolved = |c: &FinetuneConfig| {
-        let canon = |p: &Path| std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf());
-        let mut c = c.clone();
-        c.data.root = canon(&c.data.root);
-        c.data.eval_root = c.data.eval_root.as_deref().map(canon);
-        c.init = c.init.as_deref().map(canon);
-        c
-    };
-    a == b || resolved(a) == resolved(b)
-}
-
-/// The `(NDS, mAP)` or mIoU of an outcome, as table values.
-pub(crate) fn outcome_values(m: &EvalOutcome) -> (Option<f64>, Option<f64>, Option<f64>) {
-    let (nds, map) = m.detection().map_or((None, None), |(n, a)| (Some(n), Some(a)));
-    (nds, map, m.miou())
 }

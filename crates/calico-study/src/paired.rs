@@ -7,9 +7,10 @@
 
 use serde::Serialize;
 
-use crate::config::Task;
-use crate::table::{Row, TableConfig};
-use crate::table_report::CellResult;
+use calico_finetune::Task;
+
+use crate::config::{Row, TableConfig};
+use crate::report::CellResult;
 
 /// The comparisons reported when both rows are in the table, as (a, b) for `a − b`: the paper's ordering
 /// (CALICO ≥ PRC > Rand. Init.), PRC against the other LiDAR pre-trainings, CALICO against the other fused
@@ -87,7 +88,7 @@ impl PairedStats {
     /// The statistics of `(seed, a − b)` pairs (in seed order); `None` when there are none.
     pub fn from_pairs(pairs: &[(u64, f64)]) -> Option<Self> {
         let diffs: Vec<f64> = pairs.iter().map(|p| p.1).collect();
-        let (mean, std) = crate::table_report::mean_std(&diffs)?;
+        let (mean, std) = crate::report::mean_std(&diffs)?;
         let n = diffs.len() as f64;
         let t = (diffs.len() > 1 && std > 0.0).then(|| mean / (std / n.sqrt()));
         Some(PairedStats {
@@ -516,7 +517,7 @@ mod tests {
     fn with_classes(mut c: CellResult, values: &[(&str, f64)]) -> CellResult {
         c.per_class = values
             .iter()
-            .map(|&(class, value)| crate::table_report::ClassValue {
+            .map(|&(class, value)| crate::report::ClassValue {
                 class: class.to_string(),
                 value,
             })

@@ -1,7 +1,7 @@
 //! The paper's robustness comparison (Fig. 1 and 2: Rand. Init., PRC, PRC + BEVDistill, CALICO) on the
 //! label-efficiency table's synthetic world, as `cargo xtask table --robustness` adds it.
 //!
-//! In the table folder of calico-finetune it fine-tunes (or finds) a detection cell per row at the attack
+//! In the table folder it fine-tunes (or finds) a detection cell per row at the attack
 //! fraction (50 % in the paper) and at the corruption fraction (10 %), runs the attack and the corruption
 //! sweep on each (cached as `attack.json` / `corrupt.json` in the cell, reused while newer than the cell's
 //! checkpoint and made with the same settings), computes each row's CE against the Rand. Init. row of the
@@ -9,22 +9,23 @@
 
 use std::path::Path;
 
-use calico_finetune::table::{Row, TableConfig, TableObserver, cell_dir};
-use calico_finetune::{RunOptions, Task};
+use calico_finetune::{Evaluation, Task};
+use calico_io::{io_err, write_atomic};
 use calico_models::config::Modality;
-use serde::{Deserialize, Serialize};
-
-use crate::error::{Error, Result};
-use crate::finetuned::{
+use calico_robust::finetuned::{
     ATTACK_JSON, CORRUPT_JSON, FinetunedDetector, cached_sweep, fresh_json, write_attack, write_corrupt,
 };
-use crate::harness::{
+use calico_robust::harness::{
     AttackReport, CorruptConfig, CorruptionReport, attack_run, corrupt_run, corruption_errors,
 };
-use crate::report::{
-    RobustnessRow, attack_curves, plot_curves, robustness_markdown, save_json, write_atomic,
-};
-use crate::spoof::AttackConfig;
+use calico_robust::report::{RobustnessRow, attack_curves, plot_curves, robustness_markdown, save_json};
+use calico_robust::spoof::AttackConfig;
+use calico_train::RunOptions;
+use serde::{Deserialize, Serialize};
+
+use crate::config::{Row, TableConfig, cell_dir};
+use crate::error::{Error, Result};
+use crate::run::TableObserver;
 
 /// The rows of the comparison, in order: each Rand. Init. row first (the 100 % of its modality's CE).
 pub const ROWS: [Row; 5] = [
@@ -74,7 +75,7 @@ impl RobustnessPlan {
     pub fn for_table(out: &Path) -> Result<Self> {
         let path = out.join(PLAN_FILE);
         if path.is_file() {
-            let text = std::fs::read_to_string(&path).map_err(crate::error::io_err("read", &path))?;
+            let text = std::fs::read_to_string(&path).map_err(io_err("read", &path))?;
             let plan: Self = toml::from_str(&text).map_err(|e| Error::Json {
                 path: path.clone(),
                 reason: e.to_string(),
@@ -116,16 +117,12 @@ fn ensure_cell(
     let finished =
         dir.join("checkpoints").join("final.safetensors").is_file() && dir.join("metrics.json").is_file();
     if !finished {
-        observer.phase(&format!(
+        observer.section(&format!(
             "robustness: fine-tuning {} det f{fraction} s{seed}",
             row.label()
         ));
         let cfg = table.finetune_config(out, row, Task::Detection, fraction, seed)?;
-        let options = RunOptions {
-            resume: true,
-            ..Default::default()
-        };
-        calico_finetune::run(&cfg, &dir, &options, observer)?;
+        calico_finetune::run(&cfg, &dir, &RunOptions::resuming(), Evaluation::Run, observer)?;
     }
     Ok(dir)
 }
@@ -140,7 +137,7 @@ fn attack_cell(dir: &Path, plan: &RobustnessPlan, observer: &mut dyn TableObserv
     if let Some(r) = cached.filter(|r| r.config == plan.attack && budgets == plan.budgets) {
         return Ok(r);
     }
-    observer.phase(&format!("robustness: attack on {}", det.run_dir().display()));
+    observer.section(&format!("robustness: attack on {}", det.run_dir().display()));
     let library = det.training_traces(plan.attack.min_trace_points)?;
     let report = attack_run(&det, &det.eval_samples()?, &library, &plan.budgets, &plan.attack)?;
     write_attack(dir, &report)?;
@@ -166,7 +163,7 @@ fn corrupt_cell(
     if let Some(r) = cached_sweep(&path, det.model().checkpoint(), &samples, &plan.corrupt) {
         return Ok(r);
     }
-    observer.phase(&format!("robustness: corruptions on {}", det.run_dir().display()));
+    observer.section(&format!("robustness: corruptions on {}", det.run_dir().display()));
     let report = corrupt_run(&det, &samples, &plan.corrupt, &|_, _, _| {})?;
     save_json(&path, &report)?;
     observer.message(&format!(
@@ -234,12 +231,12 @@ pub fn write_robustness(out: &Path, plan: &RobustnessPlan, rows: &[RobustnessRow
         .iter()
         .filter_map(|r| r.attack.as_ref().map(|a| (r.method.as_str(), a)))
         .collect();
-    plot_curves(
+    Ok(plot_curves(
         &out.join("robustness.png"),
         "LiDAR spoofing attack success rate",
         ("spoofed points K", "ASR %"),
         &attack_curves(&named),
-    )
+    )?)
 }
 
 /// `cargo xtask table --robustness`: checks that the table folder has its worlds and pre-training runs, loads
@@ -256,5 +253,5 @@ pub fn run_comparison(table: &TableConfig, out: &Path, observer: &mut dyn TableO
     let plan = RobustnessPlan::for_table(out)?;
     robustness_table(table, out, &plan, observer)?;
     let path = out.join("robustness.md");
-    std::fs::read_to_string(&path).map_err(crate::error::io_err("read", &path))
+    Ok(std::fs::read_to_string(&path).map_err(io_err("read", &path))?)
 }

@@ -7,11 +7,12 @@ use calico_data::DetectionClass;
 use calico_train::Series;
 use serde::{Deserialize, Serialize};
 
-use crate::config::Task;
-use crate::error::{Error, Result, io_err};
+use calico_finetune::{EvalOutcome, Task};
+use calico_io::io_err;
+
+use crate::config::{Row, TableConfig};
+use crate::error::{Error, Result};
 use crate::paired::{paired_diffs, paired_markdown, per_class_markdown, per_class_paired_diffs};
-use crate::predict::EvalOutcome;
-use crate::table::{Row, TableConfig, outcome_values};
 
 /// The result of one fine-tune cell.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -61,6 +62,12 @@ impl ClassValue {
 }
 
 /// The per-class values of an evaluation.
+/// The `(NDS, mAP)` or mIoU of an outcome, as table values.
+fn outcome_values(m: &EvalOutcome) -> (Option<f64>, Option<f64>, Option<f64>) {
+    let (nds, map) = m.detection().map_or((None, None), |(n, a)| (Some(n), Some(a)));
+    (nds, map, m.miou())
+}
+
 fn outcome_classes(m: &EvalOutcome) -> Vec<ClassValue> {
     match m {
         EvalOutcome::Detection(r) => r
@@ -128,7 +135,7 @@ impl CellResult {
 
     /// The result of a finished cell folder (its `summary.json` with metrics), `None` when unfinished.
     pub fn read(dir: &Path, row: Row, task: Task, fraction: f64, seed: u64) -> Result<Option<Self>> {
-        let Some(s) = crate::train::read_summary(dir)? else {
+        let Some(s) = calico_train::read_summary(dir)? else {
             return Ok(None);
         };
         let m = &s["metrics"];
@@ -276,7 +283,7 @@ pub fn write_reports(cfg: &TableConfig, out: &Path, cells: &[CellResult]) -> Res
     let paired = paired_diffs(cfg, cells);
     let per_class = per_class_paired_diffs(cfg, cells);
     let md = markdown(cfg, &aggs) + &paired_markdown(&paired) + &per_class_markdown(&per_class);
-    calico_train::write_atomic(&out.join("table.md"), md.as_bytes())?;
+    calico_io::write_atomic(&out.join("table.md"), md.as_bytes())?;
     let json = serde_json::json!({
         "aggregates": aggs,
         "paired": paired,
@@ -284,7 +291,7 @@ pub fn write_reports(cfg: &TableConfig, out: &Path, cells: &[CellResult]) -> Res
         "cells": cells,
     });
     let text = serde_json::to_string_pretty(&json).map_err(|e| Error::InvalidArgument(e.to_string()))?;
-    calico_train::write_atomic(&out.join("table.json"), text.as_bytes())?;
+    calico_io::write_atomic(&out.join("table.json"), text.as_bytes())?;
     for (file, title, metric, pick) in [
         (
             "table.png",

@@ -15,7 +15,7 @@ use image::RgbImage;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::error::{Error, Result};
+use crate::{Error, Result};
 
 /// Normalised, augmented camera images of a batch and their geometry.
 #[derive(Debug, Clone)]

@@ -1,13 +1,14 @@
 //! `cargo xtask table --quick` as a library call: worlds, every pre-training method, 16 cells, the reports, and
 //! a second call that finds everything cached (ignored by default); a table grows by seeds in its folder; a
 //! finished cell whose config is not the table's, or another world, is refused. The whole table is ignored by
-//! default: it takes about a minute on two idle cores and several under load (run with `cargo test -p calico-finetune --test table_quick -- --ignored`).
+//! default: it takes about a minute on two idle cores and several under load (run with `cargo test -p calico-study --test table_quick -- --ignored`).
 
-use calico_finetune::table::{TableConfig, TableObserver, run_table};
-use calico_finetune::{Observer, read_cells};
+use calico_study::report::read_cells;
+use calico_study::{TableConfig, TableObserver, run_table};
+use calico_train::{Observer, RunConfig};
 
 struct Quiet;
-impl Observer for Quiet {}
+impl Observer<()> for Quiet {}
 impl TableObserver for Quiet {}
 
 #[test]
@@ -40,7 +41,7 @@ fn quick_table_runs_end_to_end_and_caches_cells() {
 
 #[test]
 fn a_finished_cell_with_another_config_is_refused_not_reused() {
-    use calico_finetune::table::Row;
+    use calico_study::Row;
     let dir = tempfile::tempdir().unwrap();
     let cfg = TableConfig {
         rows: vec![Row::RandLidar],
@@ -100,8 +101,8 @@ fn a_finished_cell_with_another_config_is_refused_not_reused() {
 
 #[test]
 fn the_ablation_rows_load_what_their_names_say() {
-    use calico_finetune::table::Row;
     use calico_models::config::Modality;
+    use calico_study::Row;
     let dir = tempfile::tempdir().unwrap();
     let cfg = TableConfig {
         rows: vec![Row::PrcRandCamera, Row::RandCamera, Row::RadCamera],
@@ -117,7 +118,7 @@ fn the_ablation_rows_load_what_their_names_say() {
     assert_eq!(ckpt("prc"), ckpt("calico"));
     assert!(!pre.join("prc/rad").exists());
     let loaded = |row: Row| -> Vec<String> {
-        let dir = calico_finetune::table::cell_dir(dir.path(), row, calico_finetune::Task::Detection, 0.5, 0);
+        let dir = calico_study::cell_dir(dir.path(), row, calico_finetune::Task::Detection, 0.5, 0);
         // A random init writes no init.json.
         let Ok(text) = std::fs::read_to_string(dir.join("init.json")) else {
             assert!(dir.join("summary.json").is_file(), "{dir:?}");
