@@ -11,14 +11,6 @@ pub enum Error {
     /// An argument or a combination of settings is out of range.
     #[error("invalid argument: {0}")]
     InvalidArgument(String),
-    /// A run folder cannot be started or resumed as asked.
-    #[error("run folder {path}: {reason}")]
-    Run {
-        /// The run (or stage) folder.
-        path: PathBuf,
-        /// What is wrong.
-        reason: String,
-    },
     /// A pooled region-id file is malformed or does not match its keyframe.
     #[error("region cache {path}: {reason}")]
     RegionCache {

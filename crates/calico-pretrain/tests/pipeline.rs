@@ -114,7 +114,10 @@ fn calico_runs_prc_then_rad_and_writes_the_run_folder() {
     assert!(rad.iter().all(|(k, _)| !k.starts_with("model.encoders.lidar.")));
     // A second run into the same folder is refused.
     let err = calico_pretrain::run(&cfg, &dir, &RunOptions::default(), &mut Silent).unwrap_err();
-    assert!(matches!(err, Error::Run { .. }), "{err}");
+    assert!(
+        matches!(err, Error::Train(calico_train::Error::RunExists { ref path }) if path == &dir),
+        "{err}"
+    );
 }
 
 #[test]
