@@ -4,7 +4,8 @@
 //! `cargo bench -p calico-models --bench lidar_profile -- <preset> <steps>` with preset one of
 //! `tiny-encoder`, `nuscenes-encoder`, `tiny-detector`, `nuscenes-detector`, `tiny-train` (with AdamW
 //! steps), `tiny-parts` (decoder and head alone), `ops` (single ops), `tiny-train-dump DIR` (the exact
-//! inputs for the PyTorch scripts), `all` (default). The sweep is `common::synthetic_sweep`. Run it under `/usr/bin/time -v`
+//! inputs for the PyTorch scripts; a relative DIR is taken from the workspace root, default
+//! `target/tiny_lidar_inputs`), `all` (default). The sweep is `common::synthetic_sweep`. Run it under `/usr/bin/time -v`
 //! for the peak RSS of one preset.
 
 mod common;
@@ -364,11 +365,15 @@ fn main() -> calico_models::Result<()> {
     let steps: usize = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(3);
     println!("threads: {}", candle_core::utils::get_num_threads());
     if which == "tiny-train-dump" {
-        let dir = std::path::PathBuf::from(
+        // cargo runs a bench in its package folder, while the commands that read the dump run from the
+        // workspace root: a relative DIR is taken from the workspace root, so both name the same folder.
+        let workspace = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let dir = workspace.join(
             args.get(1)
                 .map(String::as_str)
                 .unwrap_or("target/tiny_lidar_inputs"),
         );
+        println!("dumping the tiny LiDAR inputs into {}", dir.display());
         std::fs::create_dir_all(&dir).map_err(|source| calico_models::Error::Io {
             path: dir.clone(),
             source,

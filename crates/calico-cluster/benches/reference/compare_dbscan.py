@@ -11,9 +11,11 @@ Exactness: against scikit-learn, core points must be identical and labels identi
 (calico with `--border sklearn`, which reproduces scikit-learn's border assignment) ; the default
 nearest-core rule must agree on core points, noise and the partition of core points.
 
-Usage (the venv needs numpy, scikit-learn, open3d-cpu, dbscan):
-  /work/venvs/cluster/bin/python compare_dbscan.py --xtask target/debug/xtask --clouds /tmp/clouds \
-      --out results.json
+Usage, from the workspace root (requirements.txt pins numpy, scikit-learn, open3d-cpu and dbscan; the
+environment is made on first use in target/py/ref-cluster):
+  PY=$(bash scripts/ref-venv.sh ref-cluster crates/calico-cluster/benches/reference/requirements.txt)
+  "$PY" crates/calico-cluster/benches/reference/compare_dbscan.py --xtask target/debug/xtask \
+      --clouds /tmp/clouds --out results.json
 The clouds are written by `cargo run -p calico-cluster --example write_cloud -- DIR`.
 """
 import argparse

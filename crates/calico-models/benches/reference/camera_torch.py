@@ -4,9 +4,11 @@ Same network as `CameraEncoderConfig::tiny()` in calico-models (narrow ResNet-10
 [1,1,1,1], base width 16, stages 2..4 -> 32/64/128 ch; GeneralizedLSSFPN -> 32 ch with bilinear
 upsampling; LSS with D = 30 bins over [1, 60) m step 2, C = 16, 64x176 images, 8x22 features,
 128x128 @ 0.8 m pooled with index_add, 3-conv downsample block -> 16 x 64 x 64), the same 6-camera
-rig and the same loss (sum(y * r)). Run with the venv at /work/venvs/torch:
+rig and the same loss (sum(y * r)). Run it from the workspace root with the pinned environment of
+requirements.txt (made on first use in target/py/ref-models):
 
-    /work/venvs/torch/bin/python crates/calico-models/benches/reference/camera_torch.py --threads 2
+    PY=$(bash scripts/ref-venv.sh ref-models crates/calico-models/benches/reference/requirements.txt)
+    "$PY" crates/calico-models/benches/reference/camera_torch.py --threads 2
 
 and compare with `cargo bench -p calico-models --bench camera_profile` (CALICO_PRESET=tiny), whose
 "whole encoder" line measures the same thing, in the same shell session.

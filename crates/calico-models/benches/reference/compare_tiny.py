@@ -19,8 +19,10 @@ printed: wall-clock per training step and process CPU time (all threads) per ste
 CPU-time ratio at one thread is the least load-sensitive figure. Note: the Hungarian matching of the full model's
 loss is plain Python on the torch side (tiny_lidar_step.hungarian, 20 boxes x 32 queries; scipy is not installed).
 
-Usage: python compare_tiny.py --rust target/release/deps/model_profile-HASH --inputs target/tiny_lidar_inputs
-                              [--parts lidar,camera,full] [--rounds 3] [--steps 3] [--threads 2]
+Usage, from the workspace root, with the pinned environment of requirements.txt
+(PY=$(bash scripts/ref-venv.sh ref-models crates/calico-models/benches/reference/requirements.txt)):
+  "$PY" crates/calico-models/benches/reference/compare_tiny.py --rust target/release/deps/model_profile-HASH
+      --inputs target/tiny_lidar_inputs [--parts lidar,camera,full] [--rounds 3] [--steps 3] [--threads 2]
 """
 
 import argparse

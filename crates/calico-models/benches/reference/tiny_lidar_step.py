@@ -12,7 +12,10 @@ Rust side used, dumped by `cargo bench -p calico-models --bench lidar_profile --
 Matching cost: focal class cost 0.15 + BEV L1 0.25 (the IoU3D term of the Rust cost is left out
 here; it is a few hundred box pairs on the CPU, well under a millisecond in both).
 
-Usage: python tiny_lidar_step.py DIR STEPS   (threads: torch.set_num_threads(int(os.environ.get("TORCH_THREADS", "2"))))
+Usage, from the workspace root (threads: torch.set_num_threads(int(os.environ.get("TORCH_THREADS", "2")))):
+  cargo bench -p calico-models --bench lidar_profile -- tiny-train-dump target/tiny_lidar_inputs
+  PY=$(bash scripts/ref-venv.sh ref-models crates/calico-models/benches/reference/requirements.txt)
+  "$PY" crates/calico-models/benches/reference/tiny_lidar_step.py target/tiny_lidar_inputs STEPS
 """
 
 import json
