@@ -7,9 +7,11 @@
 # The environment is <target>/py/NAME, beside the oracle tests' environments (calico-testkit's PythonEnv):
 # <target> is $CARGO_TARGET_DIR when it is an absolute path, else the workspace's target/. It is created with
 # `python3 -m venv` ($PYTHON3 picks another interpreter; the pins are for CPython 3.11 on x86-64 Linux) and
-# filled with `pip install -r REQUIREMENTS`; a copy of the requirements file marks it finished, so a later
-# call with the same file only prints the path, and a changed file installs again. pip's output goes to
-# stderr, the path alone to stdout. Concurrent calls wait on a lock file beside the folder.
+# filled with `pip install -r REQUIREMENTS`; the file's pins (its lines without comments and blanks) mark it
+# finished, so a later call with the same pins only prints the path, and changed pins install again. References
+# with the same pins share one NAME (the PyTorch references of calico-contrast and calico-models both use
+# ref-torch; a tidy test keeps the pins of files that share a name equal). pip's output goes to stderr, the
+# path alone to stdout. Concurrent calls wait on a lock file beside the folder.
 set -euo pipefail
 
 if [[ $# -ne 2 ]]; then
@@ -42,7 +44,8 @@ exec 9>"$target/py/$name.lock"
 if command -v flock >/dev/null; then
     flock 9
 fi
-if [[ -x "$python" && -f "$marker" ]] && cmp -s "$requirements" "$marker"; then
+pins=$(grep -v -E '^[[:space:]]*(#|$)' "$requirements" || true)
+if [[ -x "$python" && -f "$marker" ]] && [[ "$(cat "$marker")" == "$pins" ]]; then
     echo "$python"
     exit 0
 fi
@@ -57,5 +60,5 @@ if [[ ! -x "$python" ]]; then
     "$base" -m venv "$dir" >&2
 fi
 "$python" -m pip install --quiet --disable-pip-version-check --only-binary=:all: -r "$requirements" >&2
-cp "$requirements" "$marker"
+printf '%s\n' "$pins" >"$marker"
 echo "$python"

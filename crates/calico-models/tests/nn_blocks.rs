@@ -1,7 +1,7 @@
 //! Tests of the differentiable building blocks in `calico_models::nn`.
 //!
 //! Known values were produced with PyTorch 2.15.0 in f64, in the pinned reference environment of
-//! `crates/calico-models/benches/reference/requirements.txt` (`bash scripts/ref-venv.sh ref-models <that file>`):
+//! `crates/calico-models/benches/reference/requirements.txt` (`bash scripts/ref-venv.sh ref-torch <that file>`):
 //! ```python
 //! x = torch.arange(6.).reshape(1,1,2,3)**2
 //! F.interpolate(x, size=(4,5), mode='bilinear', align_corners=False)  # UPSAMPLE_4X5

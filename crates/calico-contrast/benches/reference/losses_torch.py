@@ -12,9 +12,9 @@ to the largest PyTorch gradient. It also recomputes the BEVDistill Gaussian fore
 CenterPoint's gaussian_radius / draw_heatmap_gaussian (NumPy) and compares them with the Rust weights.
 
 Usage (from the workspace root; the pinned environment of requirements.txt is made on first use in
-target/py/ref-contrast):
+target/py/ref-torch):
   cargo build --release -p calico-contrast --example reference_compare
-  PY=$(bash scripts/ref-venv.sh ref-contrast crates/calico-contrast/benches/reference/requirements.txt)
+  PY=$(bash scripts/ref-venv.sh ref-torch crates/calico-contrast/benches/reference/requirements.txt)
   "$PY" crates/calico-contrast/benches/reference/losses_torch.py \
       --rust target/release/examples/reference_compare --out target/contrast-ref --rounds 3 --reps 5
 Both sides use 2 threads (torch.set_num_threads(2), RAYON_NUM_THREADS=2).

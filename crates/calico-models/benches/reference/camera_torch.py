@@ -5,9 +5,9 @@ Same network as `CameraEncoderConfig::tiny()` in calico-models (narrow ResNet-10
 upsampling; LSS with D = 30 bins over [1, 60) m step 2, C = 16, 64x176 images, 8x22 features,
 128x128 @ 0.8 m pooled with index_add, 3-conv downsample block -> 16 x 64 x 64), the same 6-camera
 rig and the same loss (sum(y * r)). Run it from the workspace root with the pinned environment of
-requirements.txt (made on first use in target/py/ref-models):
+requirements.txt (made on first use in target/py/ref-torch):
 
-    PY=$(bash scripts/ref-venv.sh ref-models crates/calico-models/benches/reference/requirements.txt)
+    PY=$(bash scripts/ref-venv.sh ref-torch crates/calico-models/benches/reference/requirements.txt)
     "$PY" crates/calico-models/benches/reference/camera_torch.py --threads 2
 
 and compare with `cargo bench -p calico-models --bench camera_profile` (CALICO_PRESET=tiny), whose

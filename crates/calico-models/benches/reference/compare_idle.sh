@@ -6,11 +6,11 @@
 # Meant for a quiet machine (`uptime` load < 1): run from anywhere, e.g.
 #   bash crates/calico-models/benches/reference/compare_idle.sh
 # PyTorch comes from the pinned environment of requirements.txt (made on first use by scripts/ref-venv.sh in
-# target/py/ref-models), or from $PYTHON. The inputs go to $INPUTS (default target/tiny_lidar_inputs; a
+# target/py/ref-torch), or from $PYTHON. The inputs go to $INPUTS (default target/tiny_lidar_inputs; a
 # relative path is taken from the workspace root, as the bench takes it).
 set -euo pipefail
 cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
-PY=${PYTHON:-$(bash scripts/ref-venv.sh ref-models crates/calico-models/benches/reference/requirements.txt)}
+PY=${PYTHON:-$(bash scripts/ref-venv.sh ref-torch crates/calico-models/benches/reference/requirements.txt)}
 INPUTS=${INPUTS:-target/tiny_lidar_inputs}
 case "$INPUTS" in
     /*) ;;

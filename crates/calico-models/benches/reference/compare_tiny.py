@@ -20,7 +20,7 @@ CPU-time ratio at one thread is the least load-sensitive figure. Note: the Hunga
 loss is plain Python on the torch side (tiny_lidar_step.hungarian, 20 boxes x 32 queries; scipy is not installed).
 
 Usage, from the workspace root, with the pinned environment of requirements.txt
-(PY=$(bash scripts/ref-venv.sh ref-models crates/calico-models/benches/reference/requirements.txt)):
+(PY=$(bash scripts/ref-venv.sh ref-torch crates/calico-models/benches/reference/requirements.txt)):
   "$PY" crates/calico-models/benches/reference/compare_tiny.py --rust target/release/deps/model_profile-HASH
       --inputs target/tiny_lidar_inputs [--parts lidar,camera,full] [--rounds 3] [--steps 3] [--threads 2]
 """

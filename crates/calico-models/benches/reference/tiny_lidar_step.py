@@ -14,7 +14,7 @@ here; it is a few hundred box pairs on the CPU, well under a millisecond in both
 
 Usage, from the workspace root (threads: torch.set_num_threads(int(os.environ.get("TORCH_THREADS", "2")))):
   cargo bench -p calico-models --bench lidar_profile -- tiny-train-dump target/tiny_lidar_inputs
-  PY=$(bash scripts/ref-venv.sh ref-models crates/calico-models/benches/reference/requirements.txt)
+  PY=$(bash scripts/ref-venv.sh ref-torch crates/calico-models/benches/reference/requirements.txt)
   "$PY" crates/calico-models/benches/reference/tiny_lidar_step.py target/tiny_lidar_inputs STEPS
 """
 
