@@ -1,5 +1,5 @@
 //! `cargo xtask attack`: the black-box LiDAR spoofing attack of Sun et al. (USENIX Security 2020) on a
-//! fine-tuned detection run (spec §7.1).
+//! fine-tuned detection run (docs/method.md §7.1).
 //!
 //! `cargo xtask attack --run RUN --budgets 60,100,200` takes the car point traces of the run's training split
 //! (ground-truth boxes), places one 10 m ahead of the ego vehicle in its lane in every usable frame of the

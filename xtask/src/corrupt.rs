@@ -1,5 +1,5 @@
 //! `cargo xtask corrupt`: nuScenes-C-style common corruptions of the LiDAR, the cameras and their alignment on
-//! a fine-tuned detection run, at 5 severities, with the corruption error against the Rand. Init. run (spec §7.2).
+//! a fine-tuned detection run, at 5 severities, with the corruption error against Rand. Init. (docs/method.md §7.2).
 //!
 //! `cargo xtask corrupt --run RUN [--reference RAND_INIT_RUN]` evaluates NDS on the run's evaluation split
 //! under each corruption and severity, then CE_c = Σ_s (1 − NDS_c,s) / Σ_s (1 − NDS_ref,c,s) and mCE (their

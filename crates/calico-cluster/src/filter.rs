@@ -1,4 +1,5 @@
-//! Cluster filters of semantic pooling (spec §3.2 step 3): a cluster is dropped when any test fails.
+//! Cluster filters of semantic pooling (docs/method.md §3.2 step 3): a cluster is dropped when any test
+//! fails.
 //!
 //! All tests use the cluster's points in the LiDAR frame: the ego test and the z tests use coordinate maxima,
 //! the thinness test the minimum-area rectangle of the (x, y) points (rotating calipers on the convex hull),
@@ -12,7 +13,8 @@ use serde::{Deserialize, Serialize};
 #[serde(rename_all = "snake_case")]
 pub enum EgoExclusion {
     /// The development code as written: drop when `max|y| < h` **or** `max|x| < h`. This also drops every
-    /// cluster lying entirely inside the strip `|x| < h` or the strip `|y| < h` (spec §3.2 keeps it for fidelity).
+    /// cluster lying entirely inside the strip `|x| < h` or the strip `|y| < h` (docs/method.md §3.2 step 3 keeps
+    /// it for fidelity).
     AsWritten,
     /// What was probably meant: drop when `max|x| < h` **and** `max|y| < h` (the cluster lies in the ego box).
     EgoBox,
@@ -76,7 +78,7 @@ pub struct SegmentFilter {
 }
 
 impl SegmentFilter {
-    /// The development code's thresholds (spec §3.2), ego test as written.
+    /// The development code's thresholds (docs/method.md §3.2), ego test as written.
     pub fn nuscenes() -> Self {
         Self {
             ego: EgoExclusion::AsWritten,

@@ -1,15 +1,16 @@
 //! Ground removal: Ground Plane Fitting (Zermas et al., ICRA 2017) as in the CALICO development code, and a
 //! RANSAC plane fit as the alternative.
 //!
-//! GPF (spec §3.2): the cloud is cut into slabs along x, `[s, s + width)` for `s = -max_range, …` below
-//! `max_range` (11 slabs of 10 m for ±54 m; points outside every slab are never ground). A slab with fewer
-//! than `lpr_count` points is skipped. Candidates are the slab points with `z >= -sensor_height - 0.5`; the
-//! lowest-point representative (LPR) is the mean z of the `lpr_count` lowest candidates, and the seeds are the
-//! candidates below `LPR + seed_threshold`. Then `iterations` times: fit a plane to the seeds (normal = the
-//! covariance eigenvector of the smallest eigenvalue, **oriented so that n_z > 0**, `d = -n · mean`) and keep
-//! the seeds with `n · p + d < distance_threshold`. Ground = slab points with `n · p + d < distance_threshold`
-//! (a signed test: everything below the plane is ground). The development code took the SVD's normal as it
-//! came, whose sign is arbitrary; orienting it up is the spec's fix (§11 item 1).
+//! GPF (docs/method.md §3.2): the cloud is cut into slabs along x, `[s, s + width)` for `s = -max_range, …`
+//! below `max_range` (11 slabs of 10 m for ±54 m; points outside every slab are never ground). A slab with
+//! fewer than `lpr_count` points is skipped. Candidates are the slab points with `z >= -sensor_height - 0.5`;
+//! the lowest-point representative (LPR) is the mean z of the `lpr_count` lowest candidates, and the seeds
+//! are the candidates below `LPR + seed_threshold`. Then `iterations` times: fit a plane to the seeds (normal
+//! = the covariance eigenvector of the smallest eigenvalue, **oriented so that n_z > 0**, `d = -n · mean`)
+//! and keep the seeds with `n · p + d < distance_threshold`. Ground = slab points with `n · p + d <
+//! distance_threshold` (a signed test: everything below the plane is ground). The development code took the
+//! SVD's normal as it came, whose sign is arbitrary; orienting it up is calico's fix (docs/method.md §3.2
+//! step 1, §11 item 1).
 
 use nalgebra::{Matrix3, SymmetricEigen, Vector3};
 use rand::{Rng, SeedableRng};

@@ -1,5 +1,5 @@
 //! Semantic pooling: BEV-range clip, ground removal, 2-D DBSCAN and cluster filters, giving every point a
-//! region id (spec §3.2, §11 items 4–5).
+//! region id (docs/method.md §3.2, §11 items 4–5).
 //!
 //! Output: one `i32` per input point, aligned with the input order: `0..K` for the points of the K kept
 //! clusters (renumbered in the order of the DBSCAN cluster ids, i.e. of each cluster's smallest core-point

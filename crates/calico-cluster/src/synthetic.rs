@@ -1,10 +1,10 @@
 //! Seeded synthetic driving scenes for tests and benchmarks: a flat ground, cars, pedestrians and trucks,
 //! poles and roadside walls, seen by a 32-beam spinning LiDAR (one sweep, or several with the ego moving).
 //!
-//! The defaults reproduce the clouds of the project's DBSCAN measurements (`candle-notes.md` §5.2): beams
-//! from −30.67° to +10.67°, 1491 azimuth steps, sensor 1.8 m above the ground, 70 m range, 2 cm range noise,
-//! 20 cars, 6 pedestrians and 4 trucks 4–50 m away (about 34k returns a sweep), plus clutter. Points are in
-//! the sensor frame of the first sweep (x, y horizontal, z up); later sweeps move the sensor along +x.
+//! The defaults reproduce the clouds of the project's DBSCAN measurements (`docs/candle-notes.md` §5.2):
+//! beams from −30.67° to +10.67°, 1491 azimuth steps, sensor 1.8 m above the ground, 70 m range, 2 cm range
+//! noise, 20 cars, 6 pedestrians and 4 trucks 4–50 m away (about 34k returns a sweep), plus clutter. Points
+//! are in the sensor frame of the first sweep (x, y horizontal, z up); later sweeps move the sensor along +x.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

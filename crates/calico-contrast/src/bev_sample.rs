@@ -1,6 +1,6 @@
 //! Differentiable bilinear sampling of BEV feature maps `[B, C, X, Y]` at metric point locations.
 //!
-//! Convention (spec §4.1, cell centres): a point at `(x, y)` metres has continuous grid coordinates
+//! Convention (docs/method.md §4.1, cell centres): a point at `(x, y)` metres has continuous grid coordinates
 //! `u = (x − x_min)/Δ − 0.5`, `v = (y − y_min)/Δ − 0.5`, so the centre of cell `(ix, iy)` is `(u, v) = (ix, iy)`.
 //! The feature is the bilinear blend of the four surrounding cells; corners outside the map contribute zero
 //! (as `grid_sample` with zero padding). The sampler is a custom op: the forward gathers, the backward

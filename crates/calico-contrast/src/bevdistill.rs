@@ -1,5 +1,5 @@
-//! BEVDistill's dense feature distillation (spec §9.3): an MSE between student and teacher BEV maps,
-//! weighted per cell by a foreground map of CenterPoint Gaussians drawn at ground-truth box centres.
+//! BEVDistill's dense feature distillation (docs/method.md §9.3): an MSE between student and teacher BEV
+//! maps, weighted per cell by a foreground map of CenterPoint Gaussians drawn at ground-truth box centres.
 //!
 //! `L = Σ_{b,x,y} w_bxy Σ_c (s_bcxy − t_bcxy)² / Σ_{b,x,y} w_bxy` (0 when no cell has weight). The loss is a
 //! fused custom op (one parallel pass per direction); the teacher is detached.

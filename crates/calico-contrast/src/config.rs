@@ -8,21 +8,21 @@ use crate::error::{Error, Result};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LossConfig {
-    /// PLRC temperature τ (spec §4.3; §11 recommends 0.1).
+    /// PLRC temperature τ (docs/method.md §4.3, §11 item 7: 0.1).
     pub plrc_tau: f64,
-    /// RAPC temperature τ (spec §4.4).
+    /// RAPC temperature τ (docs/method.md §4.4).
     pub rapc_tau: f64,
-    /// PRC mixing weight α: `L_PRC = α·PLRC + (1 − α)·RAPC` (spec §4.5; default 0.5).
+    /// PRC mixing weight α: `L_PRC = α·PLRC + (1 − α)·RAPC` (docs/method.md §4.5; default 0.5).
     pub prc_alpha: f64,
-    /// RAD temperature τ (spec §5.2; 0.1).
+    /// RAD temperature τ (docs/method.md §5.2; 0.1).
     pub rad_tau: f64,
-    /// PointContrast PointInfoNCE temperature (spec §9.1; 0.4).
+    /// PointContrast PointInfoNCE temperature (docs/method.md §9.1; 0.4).
     pub point_contrast_tau: f64,
-    /// PLRC with a random BEV grid partition (spec §9.2).
+    /// PLRC with a random BEV grid partition (docs/method.md §9.2).
     pub plrc_grid: PlrcGridConfig,
-    /// BEVDistill dense foreground-weighted distillation (spec §9.3).
+    /// BEVDistill dense foreground-weighted distillation (docs/method.md §9.3).
     pub bevdistill: BevDistillConfig,
-    /// SimIPU-style intra- and inter-modal point contrast (spec §9.5).
+    /// SimIPU-style intra- and inter-modal point contrast (docs/method.md §9.5).
     pub simipu: SimIpuConfig,
 }
 
@@ -63,8 +63,8 @@ pub struct SimIpuConfig {
 }
 
 impl LossConfig {
-    /// The project's defaults (spec §4, §5, §9, §11): τ = 0.1 for PLRC, RAPC and RAD, α = 0.5, and each
-    /// baseline with its reference values.
+    /// The project's defaults (docs/method.md §4, §5, §9, §11): τ = 0.1 for PLRC, RAPC and RAD, α = 0.5, and
+    /// each baseline with its reference values.
     pub fn calico() -> Self {
         LossConfig {
             plrc_tau: 0.1,
@@ -90,7 +90,8 @@ impl LossConfig {
         }
     }
 
-    /// [`LossConfig::calico`] with one CALICO temperature for PLRC, RAPC and RAD (the §11 sweep {0.07, 0.1, 0.2}).
+    /// [`LossConfig::calico`] with one CALICO temperature for PLRC, RAPC and RAD (docs/method.md §11 item 7:
+    /// {0.07, 0.1, 0.2}).
     pub fn calico_with_tau(tau: f64) -> Self {
         LossConfig {
             plrc_tau: tau,

@@ -1,5 +1,5 @@
 //! The per-point projection head: MLP `C → hidden → out` with BatchNorm (batch statistics in training) and
-//! ReLU between, and an L2-normalised output (spec §4.1, §11 #8).
+//! ReLU between, and an L2-normalised output (docs/method.md §4.1, §11 #8).
 
 use candle_core::{ModuleT, Tensor};
 use candle_nn::{BatchNorm, BatchNormConfig, Linear, Module, VarBuilder};

@@ -3,7 +3,8 @@
 //!
 //! Inputs are the projected, L2-normalised features of the *same* sampled points in two views, `[P, D]`
 //! each, and the region id of every point (`−1` = semantic-less). All losses are per scene (negatives come
-//! from the same scene, spec §11 #11); average over the scenes of a batch with [`mean_over_scenes`].
+//! from the same scene, docs/method.md §11 #11); average over the scenes of a batch with
+//! [`mean_over_scenes`].
 
 use std::collections::HashMap;
 
@@ -25,8 +26,8 @@ fn uniform(p: usize, weight: f64) -> Vec<f64> {
     vec![if p == 0 { 0.0 } else { weight / p as f64 }; p]
 }
 
-/// PLRC (spec §4.3), symmetric: anchors are the semantic-rich points, positives the points of the same
-/// region, candidates all sampled points (semantic-less ones are the extra negatives).
+/// PLRC (docs/method.md §4.3), symmetric: anchors are the semantic-rich points, positives the points of the
+/// same region, candidates all sampled points (semantic-less ones are the extra negatives).
 ///
 /// `L = ½ [ −(1/N) Σ_{i rich} (1/|Pos(i)|) Σ_{j ∈ Pos(i)} log softmax_S(z¹ᵢ·z²/τ)_j ] + ½ [view 2 as anchors]`.
 /// With no semantic-rich point the loss is 0 (no anchors).
@@ -56,8 +57,8 @@ fn rapc_term(regions: &[i32], tau: f64, weight: f64) -> NceTerm {
     }
 }
 
-/// RAPC (spec §4.4), symmetric: every point is an anchor with the same point in the other view as positive;
-/// other points of the anchor's region are removed from the negatives.
+/// RAPC (docs/method.md §4.4), symmetric: every point is an anchor with the same point in the other view as
+/// positive; other points of the anchor's region are removed from the negatives.
 pub fn rapc_spec(regions: &[i32], cfg: &LossConfig) -> NceSpec {
     NceSpec {
         regions: regions.to_vec(),
@@ -65,7 +66,7 @@ pub fn rapc_spec(regions: &[i32], cfg: &LossConfig) -> NceSpec {
     }
 }
 
-/// PRC (spec §4.5): `α · PLRC + (1 − α) · RAPC` over one similarity matrix.
+/// PRC (docs/method.md §4.5): `α · PLRC + (1 − α) · RAPC` over one similarity matrix.
 pub fn prc_spec(regions: &[i32], cfg: &LossConfig) -> NceSpec {
     let a = cfg.prc_alpha;
     NceSpec {
@@ -77,8 +78,8 @@ pub fn prc_spec(regions: &[i32], cfg: &LossConfig) -> NceSpec {
     }
 }
 
-/// RAD anchor weights (spec §5.2): `1 / (|R| · N_S)` per point of region `S`, all semantic-less points
-/// forming one background region; every region present then weighs the same.
+/// RAD anchor weights (docs/method.md §5.2): `1 / (|R| · N_S)` per point of region `S`, all semantic-less
+/// points forming one background region; every region present then weighs the same.
 pub fn rad_weights(regions: &[i32]) -> Vec<f64> {
     let mut counts: HashMap<i32, usize> = HashMap::new();
     for &r in regions {
@@ -91,7 +92,8 @@ pub fn rad_weights(regions: &[i32]) -> Vec<f64> {
         .collect()
 }
 
-/// RAD (spec §5.2): per-point InfoNCE from student `s_i` to teacher `t_k` (positive `t_i`), region-normalised.
+/// RAD (docs/method.md §5.2): per-point InfoNCE from student `s_i` to teacher `t_k` (positive `t_i`),
+/// region-normalised.
 pub fn rad_spec(regions: &[i32], cfg: &LossConfig) -> NceSpec {
     let term = NceTerm {
         rule: PairRule::Instance,
@@ -105,7 +107,7 @@ pub fn rad_spec(regions: &[i32], cfg: &LossConfig) -> NceSpec {
     }
 }
 
-/// PointContrast's PointInfoNCE (spec §9.1): one direction, diagonal positives, τ = 0.4.
+/// PointContrast's PointInfoNCE (docs/method.md §9.1): one direction, diagonal positives, τ = 0.4.
 pub fn point_contrast_spec(p: usize, cfg: &LossConfig) -> NceSpec {
     let term = NceTerm {
         rule: PairRule::Instance,
@@ -119,8 +121,8 @@ pub fn point_contrast_spec(p: usize, cfg: &LossConfig) -> NceSpec {
     }
 }
 
-/// PLRC with a random BEV grid partition as regions (spec §9.2), scaled by `loss_scale`; `grid_regions`
-/// from [`crate::sampler::random_grid_regions`].
+/// PLRC with a random BEV grid partition as regions (docs/method.md §9.2), scaled by `loss_scale`;
+/// `grid_regions` from [`crate::sampler::random_grid_regions`].
 pub fn plrc_grid_spec(grid_regions: &[i32], cfg: &LossConfig) -> NceSpec {
     let g = &cfg.plrc_grid;
     NceSpec {

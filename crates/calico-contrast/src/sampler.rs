@@ -1,4 +1,5 @@
-//! Region-aware point sampling (spec §4.2) and the random BEV grid partition of the PLRC-grid baseline.
+//! Region-aware point sampling (docs/method.md §4.2) and the random BEV grid partition of the PLRC-grid
+//! baseline.
 //!
 //! The sampler draws indices into a scene's point array; the same indices are used for both augmented views,
 //! so sample `i` is the same physical point in each. Output order: the semantic-rich samples first, then the
@@ -12,8 +13,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 
-/// What to do when a scene has fewer points of a kind than requested (spec §4.2: "sample with replacement or
-/// use all").
+/// What to do when a scene has fewer points of a kind than requested (docs/method.md §4.2: use them all, or
+/// fill up with replacement).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Shortfall {
     /// Take every available point once (fewer samples than requested; the losses handle any count).

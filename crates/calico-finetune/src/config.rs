@@ -81,7 +81,7 @@ pub fn parse_modality(s: &str) -> Result<Modality> {
 pub enum Preset {
     /// CPU-sized, on the built-in synthetic world.
     Tiny,
-    /// BEVFusion's fine-tune setup on nuScenes (spec §2.5).
+    /// BEVFusion's fine-tune setup on nuScenes (docs/method.md §2.5).
     Nuscenes,
 }
 
@@ -193,7 +193,8 @@ pub struct FinetuneConfig {
     pub seed: u64,
     /// The task.
     pub task: Task,
-    /// Label fraction in (0, 1]: every `round(1/fraction)`-th scene of the training split (spec §6).
+    /// Label fraction in (0, 1]: every `round(1/fraction)`-th scene of the training split (docs/method.md
+    /// §6).
     pub fraction: f64,
     /// A pre-training run folder (`runs/pretrain-<method>-...`) whose encoders initialise the model; `None`
     /// is random initialisation.
@@ -213,7 +214,8 @@ pub struct FinetuneConfig {
 /// The detection head of the tiny preset: CenterPoint. On the table's world (all 80 training keyframes, 300
 /// steps, LiDAR-only, random init) it reaches NDS 7.4 / mAP 2.9 (car AP 14.8) where the tiny TransFusion reaches
 /// NDS 1.6 / mAP 1.2 (car AP 0); TransFusion's set prediction needs 1000+ steps (README, `cargo xtask finetune`).
-/// The paper's PointPillars tables most likely use CenterPoint too (spec §2). `--head transfusion` switches.
+/// The paper's PointPillars tables most likely use CenterPoint too (docs/method.md §2). `--head transfusion`
+/// switches.
 pub const TINY_DETECTION_HEAD: DetectionHeadKind = DetectionHeadKind::CenterPoint;
 
 /// How the tiny preset's fusion fuser starts: [`FuserInit::PassThrough`], the identity on the LiDAR map. On the
@@ -448,11 +450,11 @@ impl FinetuneConfig {
         }
     }
 
-    /// BEVFusion's fine-tune defaults on nuScenes (spec §2.5): LiDAR-only PointPillars + TransFusion, 10
-    /// sweeps, AdamW lr 1e-4 wd 0.01 clip 35, 20 epochs, batch 4; [`FinetuneConfig::preset`] with fusion
-    /// switches to lr 2e-4 and 6 epochs. The cosine schedule (500-step warm-up from 1/3, min 1e-3) stands in
-    /// for the LiDAR-only cyclic schedule. No GT paste (BEVFusion's ObjectPaste would leak labels from
-    /// outside the fraction unless its database were rebuilt).
+    /// BEVFusion's fine-tune defaults on nuScenes (docs/method.md §2.5): LiDAR-only PointPillars +
+    /// TransFusion, 10 sweeps, AdamW lr 1e-4 wd 0.01 clip 35, 20 epochs, batch 4; [`FinetuneConfig::preset`]
+    /// with fusion switches to lr 2e-4 and 6 epochs. The cosine schedule (500-step warm-up from 1/3, min
+    /// 1e-3) stands in for the LiDAR-only cyclic schedule. No GT paste (BEVFusion's ObjectPaste would leak
+    /// labels from outside the fraction unless its database were rebuilt).
     pub fn nuscenes() -> Self {
         let tiny = Self::tiny();
         FinetuneConfig {

@@ -8,7 +8,7 @@
 //!   [`FinetuneConfig::with_overrides`]): the [`Task`], the label fraction, the pre-trained init, the data and
 //!   augmentations, the whole BEVFusion model ([`calico_models::config::BevFusionConfig`]), optimisation and
 //!   evaluation.
-//! - [`FinetuneData`] opens the label fraction (every `round(1/f)`-th scene of the training split, spec §6;
+//! - [`FinetuneData`] opens the label fraction (every `round(1/f)`-th training scene, docs/method.md §6;
 //!   `data.format` nuScenes or Waymo through [`calico_data::open_dataset`], Waymo keeping whole segments);
 //!   [`build_batch`] makes the typed [`TrainBatch`] of a step, with BEVFusion's global rotation / scale /
 //!   translation / flip applied to points, boxes, camera geometry and map targets alike.

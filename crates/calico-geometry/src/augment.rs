@@ -174,8 +174,8 @@ pub struct BevAugmentationConfig {
 }
 
 impl BevAugmentationConfig {
-    /// BEVFusion fine-tuning (calico-spec §2.1): rotation ±0.785 rad, scale [0.9, 1.1], translation std 0.5 m per
-    /// axis, flips of both BEV axes with p = 0.5 each.
+    /// BEVFusion fine-tuning (docs/method.md §2.1): rotation ±0.785 rad, scale [0.9, 1.1], translation std
+    /// 0.5 m per axis, flips of both BEV axes with p = 0.5 each.
     pub fn bevfusion_finetune() -> Self {
         BevAugmentationConfig {
             rotation_range_rad: [-0.785, 0.785],
@@ -186,8 +186,8 @@ impl BevAugmentationConfig {
         }
     }
 
-    /// CALICO pre-training views (calico-spec §4.1): rotation U(-pi/2, pi/2), scale U(0.9, 1.1), flips p = 0.5 per
-    /// axis, no translation (so point i of both views is the same physical point).
+    /// CALICO pre-training views (docs/method.md §4.1): rotation U(-pi/2, pi/2), scale U(0.9, 1.1), flips p =
+    /// 0.5 per axis, no translation (so point i of both views is the same physical point).
     pub fn calico_pretrain() -> Self {
         BevAugmentationConfig {
             rotation_range_rad: [-std::f32::consts::FRAC_PI_2, std::f32::consts::FRAC_PI_2],

@@ -37,7 +37,7 @@ pub enum DetectionHead {
 pub enum DetectionHeadKind {
     /// [`DetectionHead::TransFusion`] (BEVFusion's default head).
     TransFusion,
-    /// [`DetectionHead::CenterPoint`] (the head of the paper's PointPillars tables, spec §2).
+    /// [`DetectionHead::CenterPoint`] (the head of the paper's PointPillars tables, docs/method.md §2).
     CenterPoint,
 }
 

@@ -1,4 +1,4 @@
-//! The post-fusion BEV decoder: SECOND backbone + SECONDFPN neck (BEVFusion `decoder`, spec §2.4).
+//! The post-fusion BEV decoder: SECOND backbone + SECONDFPN neck (BEVFusion `decoder`, docs/method.md §2.4).
 //!
 //! Parameter paths: `decoder.backbone.blocks.*`, `decoder.neck.deblocks.*`.
 

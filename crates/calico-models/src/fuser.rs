@@ -45,7 +45,7 @@ pub struct ConvFuserConfig {
 }
 
 impl ConvFuserConfig {
-    /// BEVFusion: camera 80 + LiDAR 256 → 256 (spec §2.4).
+    /// BEVFusion: camera 80 + LiDAR 256 → 256 (docs/method.md §2.4).
     pub fn nuscenes() -> Self {
         Self {
             in_channels: vec![80, 256],

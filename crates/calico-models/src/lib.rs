@@ -3,7 +3,7 @@
 //!
 //! # Overview
 //!
-//! The model follows BEVFusion (`encoders → fuser → decoder → heads`, spec §2):
+//! The model follows BEVFusion (`encoders → fuser → decoder → heads`, docs/method.md §2):
 //!
 //! - [`lidar`]: [`lidar::LidarEncoder`] = pillarisation on the CPU ([`lidar::pillarize`], max points
 //!   per pillar, max pillars, PointPillars decoration), [`lidar::PillarFeatureNet`], a differentiable

@@ -95,17 +95,18 @@ impl FromStr for Method {
 /// One training stage: what is trained, on which batches, with which loss.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum Stage {
-    /// LiDAR encoder, two views, `L_PRC` (spec §4).
+    /// LiDAR encoder, two views, `L_PRC` (docs/method.md §4).
     Prc,
-    /// LiDAR encoder, two views, PointInfoNCE (spec §9.1).
+    /// LiDAR encoder, two views, PointInfoNCE (docs/method.md §9.1).
     PointContrast,
-    /// LiDAR encoder, two views, PLRC on random grid regions (spec §9.2).
+    /// LiDAR encoder, two views, PLRC on random grid regions (docs/method.md §9.2).
     PlrcGrid,
-    /// Camera encoder distilled from the frozen PRC teacher with `L_RAD` (spec §5).
+    /// Camera encoder distilled from the frozen PRC teacher with `L_RAD` (docs/method.md §5).
     Rad,
-    /// Camera encoder distilled from the frozen PRC teacher with BEVDistill's dense loss (spec §9.3).
+    /// Camera encoder distilled from the frozen PRC teacher with BEVDistill's dense loss (docs/method.md
+    /// §9.3).
     BevDistill,
-    /// LiDAR and camera encoders trained jointly (spec §9.5).
+    /// LiDAR and camera encoders trained jointly (docs/method.md §9.5).
     SimIpu,
 }
 
@@ -234,7 +235,7 @@ pub struct DataConfig {
     pub prefetch_batches: usize,
     /// Region-id cache folder (default `<root>/calico_cache/pool`, the folder of `cargo xtask pool`).
     pub pool_cache: Option<PathBuf>,
-    /// Distribution of the two PRC views T1, T2 (spec §4.1).
+    /// Distribution of the two PRC views T1, T2 (docs/method.md §4.1).
     pub views: BevAugmentationConfig,
     /// Distribution of the RAD transformation T3, applied to the LiDAR points and the camera geometry.
     pub t3: BevAugmentationConfig,
@@ -242,7 +243,7 @@ pub struct DataConfig {
     pub image: ImageAugmentationConfig,
 }
 
-/// Sizes of the projection heads (spec §11 #8: `C → 256 → 128`, BN + ReLU, L2-normalised).
+/// Sizes of the projection heads (docs/method.md §11 #8: `C → 256 → 128`, BN + ReLU, L2-normalised).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct HeadConfig {
@@ -313,7 +314,7 @@ pub struct PretrainConfig {
 pub enum Preset {
     /// CPU-sized: the built-in synthetic world, small encoders; the whole default run takes minutes.
     Tiny,
-    /// The paper's setup on nuScenes (spec §2, §4.6, §11).
+    /// The paper's setup on nuScenes (docs/method.md §2, §4.6, §11).
     Nuscenes,
 }
 
@@ -339,9 +340,10 @@ impl PretrainConfig {
         }
     }
 
-    /// The paper's setup (spec §2, §4, §5, §11): nuScenes keyframe + 9 sweeps, PointPillars + SECOND + FPN
-    /// (384 ch @ 128x128, 0.8 m), Swin-T + FPN + LSS (80 ch @ 128x128), N = M = 1024, τ = 0.1, α = 0.5,
-    /// AdamW lr 1e-4 wd 0.01, cosine with a 500-step warm-up, 20 epochs per stage, 4 keyframes per batch.
+    /// The paper's setup (docs/method.md §2, §4, §5, §11): nuScenes keyframe + 9 sweeps, PointPillars +
+    /// SECOND + FPN (384 ch @ 128x128, 0.8 m), Swin-T + FPN + LSS (80 ch @ 128x128), N = M = 1024, τ = 0.1, α
+    /// = 0.5, AdamW lr 1e-4 wd 0.01, cosine with a 500-step warm-up, 20 epochs per stage, 4 keyframes per
+    /// batch.
     pub fn nuscenes() -> Self {
         let stage = StageConfig {
             epochs: 20,

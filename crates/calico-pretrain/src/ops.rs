@@ -57,12 +57,12 @@ pub fn prc(z1: &Tensor, z2: &Tensor, regions: &[i32], cfg: &LossConfig) -> Resul
     nce(z1, z2, losses::prc_spec(regions, cfg))
 }
 
-/// PLRC alone (spec §4.3) of one scene.
+/// PLRC alone (docs/method.md §4.3) of one scene.
 pub fn plrc(z1: &Tensor, z2: &Tensor, regions: &[i32], cfg: &LossConfig) -> Result<Tensor> {
     nce(z1, z2, losses::plrc_spec(regions, cfg))
 }
 
-/// RAPC alone (spec §4.4) of one scene.
+/// RAPC alone (docs/method.md §4.4) of one scene.
 pub fn rapc(z1: &Tensor, z2: &Tensor, regions: &[i32], cfg: &LossConfig) -> Result<Tensor> {
     nce(z1, z2, losses::rapc_spec(regions, cfg))
 }

@@ -29,10 +29,10 @@ pub struct RunOptions {
 /// The separate terms of a composite loss (logged, not trained on separately).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct LossTerms {
-    /// PLRC of the PRC stage (spec §4.3).
+    /// PLRC of the PRC stage (docs/method.md §4.3).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub plrc: Option<f64>,
-    /// RAPC of the PRC stage (spec §4.4).
+    /// RAPC of the PRC stage (docs/method.md §4.4).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub rapc: Option<f64>,
 }

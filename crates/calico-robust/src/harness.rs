@@ -352,7 +352,7 @@ pub struct CeRow {
     pub ce: f64,
 }
 
-/// Corruption errors of a model against a reference (spec §7.2, after Hendrycks & Dietterich).
+/// Corruption errors of a model against a reference (docs/method.md §7.2, after Hendrycks & Dietterich).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CeTable {

@@ -1,13 +1,13 @@
-//! The black-box LiDAR spoofing attack of Sun et al. (USENIX Security 2020) as spec §7.1 describes it: a
-//! library of real car point traces, a trace placed range-consistently ahead of the ego vehicle, resampled to
-//! exactly K points and added to the keyframe sweep, and the success check on the detections.
+//! The black-box LiDAR spoofing attack of Sun et al. (USENIX Security 2020) as docs/method.md §7.1 describes
+//! it: a library of real car point traces, a trace placed range-consistently ahead of the ego vehicle,
+//! resampled to exactly K points and added to the keyframe sweep, and the success check on the detections.
 //!
 //! Where the K points go in the sweep matters: a hard voxelisation keeps the *first* points of each pillar, so
 //! points placed after the whole sweep are dropped wherever the real returns already fill the pillars (at the
 //! tiny preset's 1.6 m pillars that is most of the ground 10 m ahead). [`Insertion::ScanOrder`] (the default)
 //! puts each spoofed point where the sensor records it: on the ray it travels, just before that ray's real
 //! return (the spoofed pulse arrives first), so spoofed points are kept or dropped exactly as the returns of a
-//! real car there would be. [`Insertion::AfterKeyframe`] is the literal "append" of spec §7.1.
+//! real car there would be. [`Insertion::AfterKeyframe`] is the literal "append" of docs/method.md §7.1.
 
 use calico_data::{ClassLabel, DetectionClass, LidarPoint, Sample, SceneDataset};
 use calico_geometry::Box3d;
@@ -20,7 +20,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 
-/// How the attack is built and judged (spec §7.1; the numbers are this project's choices, tagged `[I]` in the spec).
+/// How the attack is built and judged (docs/method.md §7.1; the numbers are calico's choices, tagged [C]
+/// there).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AttackConfig {
@@ -94,7 +95,7 @@ impl std::str::FromStr for Insertion {
 }
 
 impl AttackConfig {
-    /// Spec §7.1: 10 m ahead, score ≥ 0.3, centre within 2 m.
+    /// docs/method.md §7.1: 10 m ahead, score ≥ 0.3, centre within 2 m.
     pub fn paper() -> Self {
         AttackConfig {
             distance_ahead_m: 10.0,

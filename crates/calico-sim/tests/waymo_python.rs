@@ -1,10 +1,10 @@
 //! Opt-in (`CALICO_PYTHON_TESTS=1`): a Waymo TFRecord written by calico-sim, parsed by the official protos (the
 //! pregenerated `dataset_pb2` of `waymo-open-dataset-tf-2-12-0==1.6.7`, no TensorFlow) and converted with the
 //! numpy port of the official `convert_range_image_to_point_cloud` (calico-data's
-//! `tests/python/waymo_write_frames.py`): the points equal the simulator's within 1e-4 m, and boxes, types,
-//! point counts, difficulty and camera calibrations equal what it wrote. The test shares calico-data's
-//! virtualenv `target/py/waymo` (calico-testkit's `WAYMO_PROTOS`: protobuf, numpy, crc32c, pillow and the
-//! unzipped wheel), creating it on first use.
+//! `crates/calico-data/tests/python/waymo_write_frames.py`): the points equal the simulator's within 1e-4 m,
+//! and boxes, types, point counts, difficulty and camera calibrations equal what it wrote. The test shares
+//! calico-data's virtualenv `target/py/waymo` (calico-testkit's `WAYMO_PROTOS`: protobuf, numpy, crc32c,
+//! pillow and the unzipped wheel), creating it on first use.
 
 mod common;
 

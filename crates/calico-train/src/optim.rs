@@ -32,7 +32,7 @@ pub struct AdamWConfig {
 }
 
 impl AdamWConfig {
-    /// The CALICO pre-training optimizer (spec §4.6: AdamW lr 1e-4, weight decay 0.01).
+    /// The CALICO pre-training optimizer (docs/method.md §4.6: AdamW lr 1e-4, weight decay 0.01).
     pub fn calico_pretrain() -> Self {
         Self {
             lr: 1e-4,

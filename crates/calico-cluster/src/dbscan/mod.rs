@@ -77,7 +77,8 @@ pub struct DbscanParams {
 }
 
 impl DbscanParams {
-    /// Semantic pooling's DBSCAN (spec §3.2): (x, y) only, eps 0.75 m, 5 samples, nearest-core borders.
+    /// Semantic pooling's DBSCAN (docs/method.md §3.2): (x, y) only, eps 0.75 m, 5 samples, nearest-core
+    /// borders.
     pub fn pooling() -> Self {
         Self {
             eps_m: 0.75,

@@ -3,10 +3,11 @@
 //! [`MapExpansion`] types the layers the 6 BEVFusion classes need (nodes, lines, polygons, drivable_area,
 //! ped_crossing, walkway, stop_line, carpark_area, road_divider, lane_divider) and keeps the other layers as raw
 //! JSON so a file round-trips. [`MapGeometry`] resolves the node tokens into coordinates once per location;
-//! [`MapGeometry::rasterize`] reproduces `NuScenesMap.get_map_mask` as BEVFusion calls it (data-formats §3):
-//! the patch is centred on the LiDAR origin and rotated by the LiDAR yaw, geometry is clipped to the patch,
-//! polygons are filled with rounded vertices and inclusive edges and their holes cleared, lines are drawn 2 px
-//! wide from truncated vertices, and the `[row = y, col = x]` canvas is transposed into `[class, x, y]`.
+//! [`MapGeometry::rasterize`] reproduces `NuScenesMap.get_map_mask` as BEVFusion calls it
+//! (docs/data-formats.md §3): the patch is centred on the LiDAR origin and rotated by the LiDAR yaw, geometry
+//! is clipped to the patch, polygons are filled with rounded vertices and inclusive edges and their holes
+//! cleared, lines are drawn 2 px wide from truncated vertices, and the `[row = y, col = x]` canvas is
+//! transposed into `[class, x, y]`.
 
 use std::collections::HashMap;
 use std::path::Path;

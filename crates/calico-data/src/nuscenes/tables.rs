@@ -1,9 +1,9 @@
 //! The 13 nuScenes v1.0 tables as typed serde records, read and written as the devkit lays them out.
 //!
-//! Field names are exactly those on disk (`docs/schema_nuscenes.md` of nuscenes-devkit). Every struct denies
-//! unknown fields, so a typo or a schema change fails at load time with the file, line and field; the only
-//! optional field in released data is `category.index` (lidarseg-era `category.json`). An empty string `""`
-//! is a null foreign key (`prev`/`next` at a chain end, a missing `visibility_token`).
+//! Field names are exactly those on disk (nuscenes-devkit's `nuscenes-devkit/docs/schema_nuscenes.md`). Every
+//! struct denies unknown fields, so a typo or a schema change fails at load time with the file, line and
+//! field; the only optional field in released data is `category.index` (lidarseg-era `category.json`). An
+//! empty string `""` is a null foreign key (`prev`/`next` at a chain end, a missing `visibility_token`).
 //!
 //! [`Tables`] holds all 13 tables of one version folder (`<root>/v1.0-mini/`, ...). [`Tables::read_dir`] reads
 //! them and [`Tables::write_dir`] writes them (each file atomically: temp file in the same folder, then rename),

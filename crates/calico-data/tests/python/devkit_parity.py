@@ -30,7 +30,7 @@ LAYERS = ["drivable_area", "ped_crossing", "walkway", "stop_line", "carpark_area
 
 
 def mask_for_lines_shapely2(lines, mask):
-    """data-formats §3.3: the devkit iterates a MultiLineString directly, which Shapely 2 forbids."""
+    """docs/data-formats.md §3.3: the devkit iterates a MultiLineString directly, which Shapely 2 forbids."""
     import cv2
 
     geoms = [lines] if lines.geom_type == "LineString" else list(lines.geoms)

@@ -2,7 +2,7 @@
 //! mmcv's `ConvModule` for 1-D and 2-D, a LayerNorm written from primitive ops, multi-head
 //! attention with the generic (differentiable) softmax, and a seeded dropout.
 //!
-//! candle's fused `LayerNorm`, `softmax_last_dim` and `sdpa` have no backward (spec notes §1.1), so
+//! candle's fused `LayerNorm`, `softmax_last_dim` and `sdpa` have no backward (docs/candle-notes.md §1.1), so
 //! none of them is used here.
 
 use std::sync::Mutex;

@@ -52,7 +52,7 @@ pub struct TransFusionLossConfig {
 }
 
 impl TransFusionLossConfig {
-    /// BEVFusion's values (spec §2.4).
+    /// BEVFusion's values (docs/method.md §2.4).
     pub fn bevfusion() -> Self {
         Self {
             cls_weight: 1.0,
@@ -98,7 +98,7 @@ pub struct TransFusionConfig {
 }
 
 impl TransFusionConfig {
-    /// BEVFusion's TransFusion head on `in_channels` BEV channels (spec §2.4).
+    /// BEVFusion's TransFusion head on `in_channels` BEV channels (docs/method.md §2.4).
     pub fn nuscenes(in_channels: usize) -> Self {
         Self {
             in_channels,

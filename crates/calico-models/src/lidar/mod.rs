@@ -1,7 +1,7 @@
 //! The LiDAR BEV encoder: PointPillars pillarisation + PillarFeatureNet + scatter, then a SECOND
 //! backbone and SECONDFPN neck (BEVFusion `configs/nuscenes/det/.../lidar/pointpillars.yaml`).
 //!
-//! The encoder output is the LiDAR BEV map that PRC contrasts (spec §2.3, §11 choice 10): in the
+//! The encoder output is the LiDAR BEV map that PRC contrasts (docs/method.md §2.3, §11 choice 10): in the
 //! nuScenes preset 384 channels on a 128×128 grid of 0.8 m cells.
 //!
 //! Deliberate deviation from BEVFusion: the PillarFeatureNet runs on the real points only and

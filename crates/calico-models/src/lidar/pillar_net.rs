@@ -117,7 +117,7 @@ impl PillarFeatureNet {
 ///
 /// Each sample's `(p_b, c)` features are transposed (small) and `index_add`-ed along dim 1 into a
 /// `(c, nx·ny)` zero grid, so the big grid is never transposed; `index_add`'s backward is an
-/// `index_select` of the grid gradient (candle notes §1.7). An empty sample yields zeros.
+/// `index_select` of the grid gradient (docs/candle-notes.md §1.7). An empty sample yields zeros.
 ///
 /// # Shapes
 /// - `pillar_feats`: `(p_total, c)`

@@ -1,8 +1,8 @@
 //! SECOND 2-D backbone and SECONDFPN neck (Yan et al., "SECOND: Sparsely Embedded Convolutional
 //! Detection", Sensors 2018; mmdet3d `backbones/second.py`, `necks/second_fpn.py`).
 //!
-//! Used twice: inside the LiDAR encoder (PointPillars pseudo-image → multi-scale BEV, spec §11
-//! choice 10) and as the post-fusion BEV decoder (spec §2.4).
+//! Used twice: inside the LiDAR encoder (PointPillars pseudo-image → multi-scale BEV, docs/method.md §11
+//! choice 10) and as the post-fusion BEV decoder (docs/method.md §2.4).
 
 use candle_core::Tensor;
 use candle_nn::{Conv2dConfig, VarBuilder};
@@ -71,7 +71,7 @@ impl SecondConfig {
         }
     }
 
-    /// BEVFusion fusion decoder: 256 → [128, 256], layers [5, 5], strides [1, 2] (spec §2.4).
+    /// BEVFusion fusion decoder: 256 → [128, 256], layers [5, 5], strides [1, 2] (docs/method.md §2.4).
     pub fn decoder() -> Self {
         Self {
             in_channels: 256,
@@ -187,7 +187,7 @@ impl SecondFpnConfig {
         }
     }
 
-    /// BEVFusion fusion decoder: [128, 256] → [256, 256], upsample [1, 2] (spec §2.4).
+    /// BEVFusion fusion decoder: [128, 256] → [256, 256], upsample [1, 2] (docs/method.md §2.4).
     pub fn decoder() -> Self {
         Self {
             in_channels: vec![128, 256],

@@ -2,7 +2,7 @@
 //!
 //! candle 0.11's CPU conv2d copies the input to NHWC on one thread and runs one small GEMM per
 //! 512-pixel tile; its input gradient goes through the direct-loop `conv_transpose2d` (about 5x the
-//! forward, candle notes §1.3), and its backward fails for strided convs whose height and width
+//! forward, docs/candle-notes.md §1.3), and its backward fails for strided convs whose height and width
 //! leave different remainders. Here, per image, `y = W (c_out, K) · cols (K, oh·ow)` with
 //! `K = c_in·kh·kw`, written straight into the NCHW output by the `gemm` crate (AVX-512 kernels,
 //! rayon threads), the bias pre-filled into the output. The backward is two custom ops:

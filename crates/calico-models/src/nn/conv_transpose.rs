@@ -1,7 +1,7 @@
 //! Transposed convolution whose kernel equals its stride (SECONDFPN's upsampling), as one CPU
 //! custom op with its own backward.
 //!
-//! candle's CPU `conv_transpose2d` is a direct loop (spec notes §1.3); with kernel = stride every
+//! candle's CPU `conv_transpose2d` is a direct loop (docs/candle-notes.md §1.3); with kernel = stride every
 //! output pixel receives exactly one input pixel, so the op is one GEMM `Y = Wᵀ·X` per image followed
 //! by a pixel shuffle. Composed from candle ops (matmul, reshape, permute, `contiguous`) the shuffle is
 //! a strided copy forward and, in backward, a strided permute plus two gradient accumulations of the
