@@ -1,5 +1,6 @@
 //! Workspace-level tests for calico.
 //!
 //! This package holds no library code: its test targets check the whole tree (`tidy.rs`: every source file
-//! documents itself, stays under the size limit, and CI runs the README's test command) and run the `xtask`
-//! commands end to end on the built-in synthetic world.
+//! documents itself, stays under the size limit, CI runs the README's test command, and every path, section
+//! citation and reference environment a file names is inside the repository) and run the `xtask` commands end
+//! to end on the built-in synthetic world.

@@ -9,8 +9,8 @@
 //! = the covariance eigenvector of the smallest eigenvalue, **oriented so that n_z > 0**, `d = -n · mean`)
 //! and keep the seeds with `n · p + d < distance_threshold`. Ground = slab points with `n · p + d <
 //! distance_threshold` (a signed test: everything below the plane is ground). The development code took the
-//! SVD's normal as it came, whose sign is arbitrary; orienting it up is calico's fix (docs/method.md §3.2
-//! step 1, §11 item 1).
+//! SVD's normal as it came, whose sign is arbitrary; orienting it up is calico's fix
+//! (docs/method.md §3.2 step 1, §11 item 1).
 
 use nalgebra::{Matrix3, SymmetricEigen, Vector3};
 use rand::{Rng, SeedableRng};

@@ -3,8 +3,8 @@
 //!
 //! # Overview
 //!
-//! * [`sample_points`] draws N semantic-rich and M semantic-less points per scene (seeded, docs/method.md
-//!   §4.2);
+//! * [`sample_points`] draws N semantic-rich and M semantic-less points per scene (seeded,
+//!   docs/method.md §4.2);
 //!   [`random_grid_regions`] gives the PLRC-grid baseline its regions.
 //! * [`sample_bev`] bilinearly samples BEV maps `[B, C, X, Y]` at metric points (cell-centre convention,
 //!   zero outside), differentiable w.r.t. the map; [`ProjectionHead`] maps `[N, C]` to unit-norm `[N, 128]`.

@@ -193,8 +193,8 @@ pub struct FinetuneConfig {
     pub seed: u64,
     /// The task.
     pub task: Task,
-    /// Label fraction in (0, 1]: every `round(1/fraction)`-th scene of the training split (docs/method.md
-    /// §6).
+    /// Label fraction in (0, 1]: every `round(1/fraction)`-th scene of the training split
+    /// (docs/method.md §6).
     pub fraction: f64,
     /// A pre-training run folder (`runs/pretrain-<method>-...`) whose encoders initialise the model; `None`
     /// is random initialisation.

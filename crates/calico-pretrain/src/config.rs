@@ -103,8 +103,8 @@ pub enum Stage {
     PlrcGrid,
     /// Camera encoder distilled from the frozen PRC teacher with `L_RAD` (docs/method.md §5).
     Rad,
-    /// Camera encoder distilled from the frozen PRC teacher with BEVDistill's dense loss (docs/method.md
-    /// §9.3).
+    /// Camera encoder distilled from the frozen PRC teacher with BEVDistill's dense loss
+    /// (docs/method.md §9.3).
     BevDistill,
     /// LiDAR and camera encoders trained jointly (docs/method.md §9.5).
     SimIpu,
