@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 
-/// How the attack is built and judged (docs/method.md §7.1; the numbers are calico's choices, tagged [C]
+/// How the attack is built and judged (docs/method.md §7.1; the numbers are calico's choices, tagged `[C]`
 /// there).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
