@@ -5,7 +5,7 @@
 //! adds are kept verbatim in each record's `extra`) and keeps the layers nothing reads (road_block,
 //! traffic_light, lane_connector, arcline_path_3, connectivity) as raw JSON, so a file round-trips; the
 //! simulator writes its maps through these types. [`MapGeometry`] resolves the node tokens into coordinates once per location;
-//! [`MapGeometry::rasterize`] reproduces `NuScenesMap.get_map_mask` as BEVFusion calls it (data-formats §3):
+//! [`MapGeometry::rasterize`] reproduces `NuScenesMap.get_map_mask` as BEVFusion calls it (docs/data-formats.md §3):
 //! the patch is centred on the LiDAR origin and rotated by the LiDAR yaw, geometry is clipped to the patch,
 //! polygons are filled with rounded vertices and inclusive edges and their holes cleared, lines are drawn 2 px
 //! wide from truncated vertices, and the `[row = y, col = x]` canvas is transposed into `[class, x, y]`.
