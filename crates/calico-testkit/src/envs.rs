@@ -26,3 +26,17 @@ pub const WAYMO_PROTOS: PythonEnv = PythonEnv::new(
 /// 3.11) and [`WAYMO_WHEEL`] without its own pinned dependencies (calico-eval's Waymo metrics parity).
 pub const WAYMO_METRICS: PythonEnv =
     PythonEnv::new("waymo-metrics", &["tensorflow-cpu==2.13.0"]).with_no_deps(&[WAYMO_WHEEL]);
+
+/// spconv 2.3.8's CPU build (the `spconv` package; `spconv-cu*` are the CUDA builds) with the torch it runs on and
+/// its own compiled dependencies, pinned (calico-sparse's spconv parity test and side-by-side bench).
+pub const SPCONV: PythonEnv = PythonEnv::new(
+    "spconv",
+    &[
+        "numpy==2.4.6",
+        "torch==2.15.0",
+        "pccm==0.4.16",
+        "ccimport==0.4.4",
+        "cumm==0.7.11",
+        "spconv==2.3.8",
+    ],
+);

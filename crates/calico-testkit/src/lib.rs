@@ -9,7 +9,7 @@
 //! - [`run`]: runs a command (an oracle script, a setup step) and turns a failure into an [`Error`] that holds
 //!   the command line, the exit status and the end of its output.
 //! - [`envs`]: the environments the tests share ([`envs::NUSCENES_DEVKIT`], [`envs::WAYMO_PROTOS`],
-//!   [`envs::WAYMO_METRICS`]).
+//!   [`envs::WAYMO_METRICS`], [`envs::SPCONV`]).
 //!
 //! A key design decision: an environment is reused only while its manifest (the list of what it installs) is
 //! the one in the marker file it wrote when it was finished, so changing a pin re-runs the setup instead of
