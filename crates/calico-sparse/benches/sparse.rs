@@ -17,7 +17,9 @@ use std::hint::black_box;
 use std::time::Instant;
 
 use calico_cluster::synthetic::{SceneConfig, driving_scene};
-use calico_sparse::{RulebookCache, SparseConv3d, SparseConvConfig, SparseTensor, SubMConv3d};
+use calico_sparse::{
+    ConvGeometry, Rulebook, RulebookCache, SparseConv3d, SparseConvConfig, SparseTensor, SubMConv3d,
+};
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use criterion::Criterion;
@@ -102,6 +104,24 @@ const CASES: [(&str, &str, bool); 4] = [
 fn time(repeats: usize) {
     let s = setup();
     let mut fields = vec![format!("\"sites\": {}", s.sites.len())];
+    let geometries = [
+        ("subm", ConvGeometry::submanifold([3; 3], [1; 3]).unwrap()),
+        (
+            "strided",
+            ConvGeometry::strided([3; 3], [2; 3], [1; 3], [1; 3]).unwrap(),
+        ),
+    ];
+    for (layer, g) in geometries {
+        let mut ms: Vec<f64> = (0..repeats)
+            .map(|_| {
+                let t = Instant::now();
+                black_box(Rulebook::new(&s.sites, g).unwrap());
+                t.elapsed().as_secs_f64() * 1e3
+            })
+            .collect();
+        ms.sort_by(f64::total_cmp);
+        fields.push(format!("\"{layer}/rulebook\": {:?}", ms));
+    }
     for (layer, what, backward) in CASES {
         call(&s, layer, backward);
         let mut ms: Vec<f64> = (0..repeats)
