@@ -96,6 +96,18 @@ impl Core {
         Ok(Core { weight, bias, c_in })
     }
 
+    /// A submanifold or strided layer's forward: its rulebook from `cache` under `key`, or built.
+    fn forward(
+        &self,
+        key: Option<&IndexKey>,
+        geometry: ConvGeometry,
+        x: &SparseTensor,
+        cache: &mut RulebookCache,
+    ) -> Result<SparseTensor> {
+        let book = cache.rulebook(key, x.sites(), geometry)?;
+        self.run(book, Direction::Forward, x)
+    }
+
     fn run(&self, rulebook: Arc<Rulebook>, dir: Direction, x: &SparseTensor) -> Result<SparseTensor> {
         if x.channels() != self.c_in {
             return Err(Error::Shape(format!(
@@ -154,20 +166,9 @@ impl SubMConv3d {
         })
     }
 
-    /// The weight `[k0, k1, k2, c_in, c_out]`.
-    pub fn weight(&self) -> &Tensor {
-        &self.core.weight
-    }
-
-    /// The bias, if any.
-    pub fn bias(&self) -> Option<&Tensor> {
-        self.core.bias.as_ref()
-    }
-
     /// The convolution on `x`'s sites (its rulebook from `cache` under the layer's key, or built).
     pub fn forward(&self, x: &SparseTensor, cache: &mut RulebookCache) -> Result<SparseTensor> {
-        let book = cache.rulebook(self.key.as_ref(), x.sites(), self.geometry)?;
-        self.core.run(book, Direction::Forward, x)
+        self.core.forward(self.key.as_ref(), self.geometry, x, cache)
     }
 }
 
@@ -196,20 +197,9 @@ impl SparseConv3d {
         })
     }
 
-    /// The weight `[k0, k1, k2, c_in, c_out]`.
-    pub fn weight(&self) -> &Tensor {
-        &self.core.weight
-    }
-
-    /// The bias, if any.
-    pub fn bias(&self) -> Option<&Tensor> {
-        self.core.bias.as_ref()
-    }
-
     /// The convolution of `x` (its output grid from [`ConvGeometry::output_shape`]).
     pub fn forward(&self, x: &SparseTensor, cache: &mut RulebookCache) -> Result<SparseTensor> {
-        let book = cache.rulebook(self.key.as_ref(), x.sites(), self.geometry)?;
-        self.core.run(book, Direction::Forward, x)
+        self.core.forward(self.key.as_ref(), self.geometry, x, cache)
     }
 }
 
@@ -239,19 +229,27 @@ impl SparseInverseConv3d {
         })
     }
 
-    /// The weight `[k0, k1, k2, c_in, c_out]`.
-    pub fn weight(&self) -> &Tensor {
-        &self.core.weight
-    }
-
-    /// The bias, if any.
-    pub fn bias(&self) -> Option<&Tensor> {
-        self.core.bias.as_ref()
-    }
-
     /// `x` (on the output sites of the strided layer of the key) mapped back to that layer's input sites.
     pub fn forward(&self, x: &SparseTensor, cache: &mut RulebookCache) -> Result<SparseTensor> {
         let book = cache.inverse(&self.key, x.sites(), self.kernel)?;
         self.core.run(book, Direction::Inverse, x)
     }
 }
+
+/// The variables' accessors of each layer.
+macro_rules! variables {
+    ($($layer:ty),*) => {$(
+        impl $layer {
+            /// The weight `[k0, k1, k2, c_in, c_out]`.
+            pub fn weight(&self) -> &Tensor {
+                &self.core.weight
+            }
+
+            /// The bias, if any.
+            pub fn bias(&self) -> Option<&Tensor> {
+                self.core.bias.as_ref()
+            }
+        }
+    )*};
+}
+variables!(SubMConv3d, SparseConv3d, SparseInverseConv3d);

@@ -94,18 +94,7 @@ fn check(case: &Case, seed: u64, submanifold: bool, dtype: DType, mode: OpsMode)
     );
 
     let r = random_vec(seed + 3, outs.len() * case.c_out);
-    let rt = Tensor::from_vec(r.clone(), (outs.len(), case.c_out), &dev)
-        .unwrap()
-        .to_dtype(dtype)
-        .unwrap();
-    let grads = with_ops_mode(mode, || {
-        (y.features() * rt)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap()
-    });
+    let grads = grads_of_dot(y.features(), &r, mode);
     let (dx, dw) = dense_conv_grads(&geometry, &input, &coords, &outs, &w, &r, case.c_out);
     let got_dx = values(grads.get(xv.as_tensor()).unwrap());
     let got_dw = values(grads.get(&weight).unwrap());
@@ -301,18 +290,7 @@ fn inverse_layers_equal_the_dense_transposed_convolution_back_at_the_input_sites
             "inverse forward {mode:?}: {}",
             rel_err(&got, &want)
         );
-        let rt = Tensor::from_vec(r, (coords.len(), c_out), &dev)
-            .unwrap()
-            .to_dtype(dtype)
-            .unwrap();
-        let grads = with_ops_mode(mode, || {
-            (y.features() * rt)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap()
-        });
+        let grads = grads_of_dot(y.features(), &r, mode);
         let got_dx = values(grads.get(xv.as_tensor()).unwrap());
         let got_dw = values(grads.get(up.weight()).unwrap());
         assert!(

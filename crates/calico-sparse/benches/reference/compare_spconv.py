@@ -71,7 +71,8 @@ for case in {CASES!r}:
     out[case] = sorted(ms)
 print(json.dumps(out))
 """
-    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    # Passive OpenMP waits: spinning workers would take the other core from everything else on a loaded machine.
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads), OMP_WAIT_POLICY="PASSIVE")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 

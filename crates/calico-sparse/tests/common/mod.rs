@@ -233,3 +233,12 @@ pub fn dense_conv_grads(
     let dx_rows = in_sites.iter().flat_map(|&s| dx.row(s).to_vec()).collect();
     (dx_rows, dw)
 }
+
+/// The gradients of `Σ y ⊙ r` (`r` row-major, the shape of `y`) in `mode`.
+pub fn grads_of_dot(y: &Tensor, r: &[f64], mode: calico_ops::OpsMode) -> candle_core::backprop::GradStore {
+    let rt = Tensor::from_vec(r.to_vec(), y.shape(), &Device::Cpu)
+        .unwrap()
+        .to_dtype(y.dtype())
+        .unwrap();
+    calico_ops::with_ops_mode(mode, || (y * rt).unwrap().sum_all().unwrap().backward().unwrap())
+}
