@@ -9,6 +9,9 @@ pub enum Error {
     /// A tensor operation failed inside candle.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
+    /// A sparse convolution failed in calico-sparse.
+    #[error(transparent)]
+    Sparse(#[from] calico_sparse::Error),
     /// A grid, box or camera computation failed in calico-geometry.
     #[error(transparent)]
     Geometry(#[from] calico_geometry::Error),

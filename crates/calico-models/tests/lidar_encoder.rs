@@ -25,6 +25,8 @@ fn small_pillars() -> PillarConfig {
 
 fn small_encoder_cfg() -> LidarEncoderConfig {
     LidarEncoderConfig {
+        backbone: Default::default(),
+        voxelnet: None,
         voxelize: small_pillars(),
         pillar_net: PillarFeatureNetConfig {
             feat_channels: vec![8, 8],

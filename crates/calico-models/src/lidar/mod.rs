@@ -1,5 +1,7 @@
 //! The LiDAR BEV encoder: PointPillars pillarisation + PillarFeatureNet + scatter, then a SECOND
 //! backbone and SECONDFPN neck (BEVFusion `configs/nuscenes/det/.../lidar/pointpillars.yaml`).
+//! The VoxelNet encoder of `voxelnet_0p075` (sparse 3-D convolutions) is [`VoxelNetEncoder`]; a config picks one
+//! with [`LidarEncoderConfig::backbone`].
 //!
 //! The encoder output is the LiDAR BEV map that PRC contrasts (spec §2.3, §11 choice 10): in the
 //! nuScenes preset 384 channels on a 128×128 grid of 0.8 m cells.
@@ -20,12 +22,17 @@ mod pillar_net;
 mod pillarize;
 mod second;
 mod segment_max;
+mod voxelnet;
 
 pub use pillar_net::{PillarFeatureNet, PillarFeatureNetConfig, scatter_to_bev};
 pub use pillarize::{DECORATED_DIMS, POINT_DIMS, PillarBatch, PillarConfig, Pillars, kept_points, pillarize};
 pub(crate) use second::ConvBnRelu;
 pub use second::{Second, SecondConfig, SecondFpn, SecondFpnConfig};
 pub use segment_max::segment_max;
+pub use voxelnet::{
+    HardVoxelConfig, SparseEncoder, SparseEncoderConfig, VoxelBatch, VoxelNetConfig, VoxelNetEncoder,
+    hard_voxelize,
+};
 
 use candle_core::{Device, Tensor};
 use candle_nn::VarBuilder;
@@ -91,16 +98,35 @@ impl BevBackbone {
     }
 }
 
+/// Which LiDAR backbone a model uses (`lidar.backbone`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum LidarBackbone {
+    /// PointPillars: pillars, PillarFeatureNet, scatter, SECOND + SECONDFPN (the default).
+    #[default]
+    #[serde(rename = "pointpillars")]
+    PointPillars,
+    /// VoxelNet: hard voxels, mean VFE, the sparse `SparseEncoder`, SECOND + SECONDFPN
+    /// ([`LidarEncoderConfig::voxelnet`]).
+    #[serde(rename = "voxelnet")]
+    VoxelNet,
+}
+
 /// LiDAR encoder configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LidarEncoderConfig {
+    /// `pointpillars` or `voxelnet`; configs written before the key existed read as `pointpillars`.
+    #[serde(default)]
+    pub backbone: LidarBackbone,
     /// Pillar grid and capacities.
     pub voxelize: PillarConfig,
     /// PillarFeatureNet widths.
     pub pillar_net: PillarFeatureNetConfig,
     /// SECOND + SECONDFPN on the pseudo-image; `None` returns the raw pseudo-image.
     pub bev_backbone: Option<BevBackboneConfig>,
+    /// The VoxelNet encoder (`backbone = "voxelnet"`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub voxelnet: Option<VoxelNetConfig>,
 }
 
 impl LidarEncoderConfig {
@@ -108,6 +134,8 @@ impl LidarEncoderConfig {
     /// layers [3, 5, 5] strides [2, 2, 2] → FPN [128; 3] upsample [0.5, 1, 2] → 384 ch @ 128×128.
     pub fn nuscenes() -> Self {
         Self {
+            backbone: LidarBackbone::PointPillars,
+            voxelnet: None,
             voxelize: PillarConfig::nuscenes(),
             pillar_net: PillarFeatureNetConfig::nuscenes(),
             bev_backbone: Some(BevBackboneConfig {
@@ -121,6 +149,8 @@ impl LidarEncoderConfig {
     /// strides [1, 2, 2] → FPN [32; 3] upsample [1, 2, 4] → 96 ch @ 128×128 (0.8 m).
     pub fn tiny() -> Self {
         Self {
+            backbone: LidarBackbone::PointPillars,
+            voxelnet: None,
             voxelize: PillarConfig::tiny(),
             pillar_net: PillarFeatureNetConfig::tiny(),
             bev_backbone: Some(BevBackboneConfig {
@@ -194,6 +224,21 @@ pub struct LidarEncoder {
 impl LidarEncoder {
     /// Builds the encoder under `vb` (normally `encoders.lidar`).
     pub fn new(cfg: &LidarEncoderConfig, vb: VarBuilder) -> Result<Self> {
+        match (cfg.backbone, &cfg.voxelnet) {
+            (LidarBackbone::PointPillars, _) => {}
+            (LidarBackbone::VoxelNet, None) => {
+                return Err(Error::InvalidArgument(
+                    "lidar.backbone = \"voxelnet\" needs a lidar.voxelnet section".into(),
+                ));
+            }
+            (LidarBackbone::VoxelNet, Some(_)) => {
+                return Err(Error::InvalidArgument(
+                    "lidar.backbone = \"voxelnet\": build it with VoxelNetEncoder; the BEVFusion model and the \
+                     trainers take pillars only so far"
+                        .into(),
+                ));
+            }
+        }
         cfg.voxelize.validate()?;
         let pillar_net = PillarFeatureNet::new(&cfg.pillar_net, vb.pp("backbone").pp("pts_voxel_encoder"))?;
         let bev_backbone = match &cfg.bev_backbone {
