@@ -26,7 +26,7 @@
 //! # Example
 //!
 //! ```
-//! use calico_pretrain::{Method, PretrainConfig, Stage};
+//! use calico_pretrain::{Method, PretrainConfig, RunConfig, Stage};
 //! use std::path::Path;
 //!
 //! let cfg = PretrainConfig::tiny().with_overrides(&["method=prc-bevdistill", "rad.epochs=3", "loss.rad_tau=0.2"])?;
@@ -63,7 +63,7 @@ mod regions;
 mod stages;
 mod train;
 
-pub use calico_train::{DeviceSpec, Existing, Observer, PhaseOutcome, Preset, RunOptions, Silent};
+pub use calico_train::{DeviceSpec, Existing, Observer, PhaseOutcome, Preset, RunConfig, RunOptions, Silent};
 pub use config::{DataConfig, HeadConfig, Method, PretrainConfig, Stage, StageConfig};
 pub use data::{
     Batch, Keyframe, PretrainData, SceneItem, View, batch_rng, build_batch, epoch_order, steps_per_epoch,

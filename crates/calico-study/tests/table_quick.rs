@@ -1,7 +1,7 @@
-//! `cargo xtask table --quick` as a library call: worlds, every pre-training method, 16 cells, the reports, and
-//! a second call that finds everything cached (ignored by default); a table grows by seeds in its folder; a
-//! finished cell whose config is not the table's, or another world, is refused. The whole table is ignored by
-//! default: it takes about a minute on two idle cores and several under load (run with `cargo test -p calico-study --test table_quick -- --ignored`).
+//! `cargo xtask table --quick` as a library call (the quick form of the table study, which CI runs): worlds,
+//! every pre-training method, 16 cells, the reports, and a second call that finds everything cached; another
+//! recipe in the same folder is refused, as is a finished cell of another config or world; the ablation rows
+//! load what their names say. About a minute on two idle cores.
 
 use calico_study::report::read_cells;
 use calico_study::{TableConfig, TableObserver, run_table};
@@ -12,7 +12,6 @@ impl Observer<()> for Quiet {}
 impl TableObserver for Quiet {}
 
 #[test]
-#[ignore = "about a minute on two idle cores (the whole quick table)"]
 fn quick_table_runs_end_to_end_and_caches_cells() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = TableConfig::quick();
