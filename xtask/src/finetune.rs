@@ -23,6 +23,7 @@ use std::time::Instant;
 use anyhow::Context;
 use calico_finetune::{EvalOutcome, Evaluation, FinetuneConfig, FinetuneSummary, Preset, Task};
 use calico_models::config::{DetectionHeadKind, Modality};
+use calico_models::lidar::LidarBackbone;
 use calico_train::{RunConfig, RunOptions};
 
 use crate::info::DatasetKind;
@@ -54,6 +55,10 @@ pub struct Args {
     /// with --config: the file's unless given].
     #[arg(long, value_parser = parse_head)]
     head: Option<DetectionHeadKind>,
+    /// LiDAR branch: pointpillars (the preset's) or voxelnet (the preset's VoxelNet, as `cargo xtask pretrain
+    /// --lidar voxelnet` pre-trains it) [with --config: the file's unless given].
+    #[arg(long, value_parser = crate::util::parse_lidar)]
+    lidar: Option<LidarBackbone>,
     /// Preset: tiny (synthetic world, CPU) or nuscenes (BEVFusion's fine-tune defaults).
     #[arg(long, value_parser = parse_preset, default_value = "tiny")]
     preset: Preset,
@@ -141,6 +146,9 @@ impl Args {
                 anyhow::bail!("--head {} needs --task det", kind.name());
             }
             cfg.set_detection_head(self.preset, kind);
+        }
+        if let Some(b) = self.lidar {
+            cfg.set_lidar_backbone(self.preset, b);
         }
         if let Some(f) = self.fraction {
             cfg.fraction = f;

@@ -8,8 +8,8 @@
 //!
 //! Settings, later ones winning: `--preset` (or `--config FILE`), then the explicit flags (`--method`,
 //! `--epochs`, `--batch`, `--lr`, `--seed`, `--device`, `--data`/`--root`, `--dataset`, `--limit`,
-//! `--max-steps`), then every `--set key=value` (dotted keys of the TOML config, values in TOML syntax:
-//! `--set loss.prc_alpha=0.9`). `--dataset waymo --root DIR` adapts the preset to Waymo data first.
+//! `--max-steps`, `--lidar pointpillars|voxelnet`), then every `--set key=value` (dotted keys of the TOML
+//! config, values in TOML syntax: `--set loss.prc_alpha=0.9`). `--dataset waymo --root DIR` adapts the preset to Waymo data first.
 //! `--print-config` prints the resolved config and exits. `--resume RUN` continues a stopped or interrupted
 //! run with the config stored in it (other settings are refused). `--device cuda:N` needs a build with the
 //! opt-in `cuda` feature (and the CUDA toolkit): `cargo run -p xtask --features cuda -- pretrain --device cuda:0`.
@@ -18,6 +18,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, bail};
+use calico_models::lidar::LidarBackbone;
 use calico_pretrain::{DeviceSpec, Method, Preset, PretrainConfig, RunSummary};
 use calico_train::{RunConfig, RunOptions};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -70,6 +71,10 @@ pub struct Args {
     /// Stop every stage after this many steps.
     #[arg(long)]
     max_steps: Option<u64>,
+    /// LiDAR encoder of every stage (and RAD's teacher): pointpillars (the preset's) or voxelnet (the preset's
+    /// VoxelNet; `lidar.voxelnet.*` keys then tune it).
+    #[arg(long, value_parser = crate::util::parse_lidar)]
+    lidar: Option<LidarBackbone>,
     /// Override any config key: `--set prc.epochs=3 --set loss.prc_alpha=0.9` (TOML values).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     set: Vec<String>,
@@ -109,6 +114,7 @@ impl Args {
             || self.dataset.is_some()
             || self.limit.is_some()
             || self.max_steps.is_some()
+            || self.lidar.is_some()
             || !self.set.is_empty()
             || self.run.is_some()
     }
@@ -127,6 +133,9 @@ impl Args {
             if kind == DatasetKind::Waymo && !root_given {
                 bail!("--dataset waymo needs --root DIR (a folder of *.tfrecord files)");
             }
+        }
+        if let Some(b) = self.lidar {
+            base.set_lidar_backbone(self.preset, b);
         }
         let mut sets: Vec<String> = Vec::new();
         if let Some(m) = self.method {

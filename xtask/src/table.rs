@@ -38,6 +38,10 @@ pub struct Args {
     /// Detection head of the detection cells: centerpoint (default) or transfusion.
     #[arg(long, value_parser = parse_head)]
     head: Option<DetectionHeadKind>,
+    /// LiDAR encoder of every pre-training and cell: pointpillars (default) or voxelnet (the tiny VoxelNet on
+    /// the table's 64 x 64 grid).
+    #[arg(long, value_parser = crate::util::parse_lidar)]
+    lidar: Option<calico_models::lidar::LidarBackbone>,
     /// Table folder (default `runs/table`, or `runs/table-quick`).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -124,6 +128,9 @@ fn table_config(args: &Args) -> anyhow::Result<TableConfig> {
     }
     if let Some(h) = args.head {
         cfg.det_head = h;
+    }
+    if let Some(b) = args.lidar {
+        cfg.lidar = b;
     }
     if let Some(n) = args.train_scenes {
         cfg.world.train_scenes = n;
@@ -236,6 +243,10 @@ mod tests {
         let tf = config(&["--head", "transfusion"]).unwrap();
         assert_eq!(tf.det_head, DetectionHeadKind::TransFusion);
         assert!(config(&["--head", "fcos"]).is_err());
+        let vox = config(&["--lidar", "voxelnet"]).unwrap();
+        assert_eq!(vox.lidar, calico_models::lidar::LidarBackbone::VoxelNet);
+        assert!(!vox.shares_runs_with(&TableConfig::tiny()), "other pre-training runs");
+        assert!(config(&["--lidar", "pillars"]).is_err());
         let rows = config(&["--rows", "rand-l,calico"]).unwrap().rows;
         assert_eq!(rows, vec![Row::RandLidar, Row::Calico]);
         assert!(config(&["--rows", "rand-l,simclr"]).is_err());

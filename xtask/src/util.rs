@@ -8,6 +8,11 @@ pub fn project_root() -> PathBuf {
     manifest.parent().map(PathBuf::from).unwrap_or(manifest)
 }
 
+/// Parses `--lidar pointpillars|voxelnet`.
+pub fn parse_lidar(s: &str) -> Result<calico_models::lidar::LidarBackbone, String> {
+    s.parse().map_err(|e: calico_models::Error| e.to_string())
+}
+
 /// Parses one subcommand's arguments from `argv` (its name first), as the command line would: the unit tests'
 /// way into the flag handling without the whole CLI.
 #[cfg(test)]

@@ -14,7 +14,7 @@ use calico_geometry::camera::{ImageAugMode, ImageAugmentationConfig};
 use calico_models::config::{BevFusionConfig, DetectionHead, DetectionHeadKind, Modality, NUSCENES_CLASSES};
 use calico_models::fuser::FuserInit;
 use calico_models::heads::SegmentationHeadConfig;
-use calico_models::lidar::OutGrid;
+use calico_models::lidar::{LidarBackbone, LidarEncoderConfig, OutGrid, VoxelNetConfig};
 use calico_train::{AdamWConfig, CosineSchedule};
 use calico_train::{DeviceSpec, Preset};
 use serde::{Deserialize, Serialize};
@@ -242,10 +242,10 @@ pub fn tiny_model(task: Task, modality: Modality) -> Result<BevFusionConfig> {
 /// both have the part and an encoder's output channels agree, so that switching the modality of a run's config
 /// (a table cell's, say) keeps the geometry its pre-trained weights were learnt on.
 fn keep_geometry(model: &mut BevFusionConfig, old: &BevFusionConfig) {
-    if let (Some(new), Some(old)) = (model.lidar.as_mut(), old.lidar.as_ref())
-        && new.out_channels() == old.out_channels()
+    if let (Some(new), Some(old)) = (model.lidar.as_ref(), old.lidar.as_ref())
+        && (new.out_channels() == old.out_channels() || old.backbone != new.backbone)
     {
-        *new = old.clone();
+        set_lidar_encoder(model, old.clone());
     }
     if let (Some(new), Some(old)) = (model.camera.as_mut(), old.camera.as_ref())
         && new.vtransform.out_channels == old.vtransform.out_channels
@@ -254,6 +254,44 @@ fn keep_geometry(model: &mut BevFusionConfig, old: &BevFusionConfig) {
     }
     if let (Some(new), Some(old)) = (model.heads.map.as_mut(), old.heads.map.as_ref()) {
         new.output_grid = old.output_grid;
+    }
+}
+
+/// Puts `lidar` into a model that has a LiDAR branch, and its output channels into the first module that reads
+/// them: the fuser's LiDAR input, else the decoder, else the heads. A model without a LiDAR branch is left
+/// alone.
+pub fn set_lidar_encoder(cfg: &mut BevFusionConfig, lidar: LidarEncoderConfig) {
+    if cfg.lidar.is_none() {
+        return;
+    }
+    let c = lidar.out_channels();
+    cfg.lidar = Some(lidar);
+    if let Some(f) = cfg.fuser.as_mut() {
+        if let Some(l) = f.in_channels.last_mut() {
+            *l = c;
+        }
+        return;
+    }
+    if let Some(d) = cfg.decoder.as_mut() {
+        d.backbone.in_channels = c;
+        return;
+    }
+    match cfg.heads.object.as_mut() {
+        Some(DetectionHead::TransFusion(t)) => t.in_channels = c,
+        Some(DetectionHead::CenterPoint(p)) => p.in_channels = c,
+        None => {}
+    }
+    if let Some(m) = cfg.heads.map.as_mut() {
+        m.in_channels = c;
+    }
+}
+
+/// The `preset`'s VoxelNet: [`VoxelNetConfig::tiny_wide`] (32 channels on 64 x 64 cells of 1.6 m) or
+/// [`VoxelNetConfig::nuscenes`] (BEVFusion's voxelnet_0p075), as pre-training's `set_lidar_backbone` picks it.
+pub fn voxelnet_preset(preset: Preset) -> VoxelNetConfig {
+    match preset {
+        Preset::Tiny => VoxelNetConfig::tiny_wide(),
+        Preset::Nuscenes => VoxelNetConfig::nuscenes(),
     }
 }
 
@@ -520,6 +558,17 @@ impl FinetuneConfig {
         self.apply_dataset_to_model();
     }
 
+    /// Switches the LiDAR branch (`model.lidar.backbone`) to `backbone` at the `preset`'s sizes
+    /// ([`voxelnet_preset`]), on the pillars' z range (the dataset's), with the decoder or fuser following its
+    /// channels; a camera-only config is left alone. A VoxelNet fine-tune loads a VoxelNet pre-training run
+    /// (`cargo xtask pretrain --lidar voxelnet`): `load_init` refuses a LiDAR config that differs.
+    pub fn set_lidar_backbone(&mut self, preset: Preset, backbone: LidarBackbone) {
+        if let Some(mut lidar) = self.model.lidar.clone() {
+            lidar.set_backbone(backbone, voxelnet_preset(preset));
+            set_lidar_encoder(&mut self.model, lidar);
+        }
+    }
+
     /// The kind of the detection head (`None` for segmentation).
     pub fn detection_head(&self) -> Option<DetectionHeadKind> {
         self.model.heads.object.as_ref().map(DetectionHead::kind)
@@ -554,7 +603,7 @@ impl FinetuneConfig {
         if self.data.format == DatasetKind::Waymo
             && let Some(l) = self.model.lidar.as_mut()
         {
-            l.voxelize.z_range_m = WAYMO_Z_RANGE_M;
+            l.set_z_range_m(WAYMO_Z_RANGE_M);
         }
     }
 
@@ -651,6 +700,15 @@ impl calico_train::RunConfig for FinetuneConfig {
         self.data.augmentation.validate()?;
         self.data.image_train.validate()?;
         self.data.image_test.validate()?;
+        if let Some(l) = &self.model.lidar {
+            if l.backbone == LidarBackbone::VoxelNet && l.voxelnet.is_none() {
+                return bad(
+                    "model.lidar.backbone = \"voxelnet\" needs a model.lidar.voxelnet section (`cargo xtask \
+                     finetune --lidar voxelnet` writes the preset's)",
+                );
+            }
+            l.out_grid()?;
+        }
         self.model.validate()?;
         Ok(())
     }

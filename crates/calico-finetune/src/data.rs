@@ -17,7 +17,7 @@ pub use calico_images::ImageBatch;
 use calico_images::{SampleImages, augment_images};
 use calico_models::config::{BevFusionConfig, NUSCENES_CLASSES};
 use calico_models::heads::GtBox;
-use calico_models::lidar::OutGrid;
+use calico_models::lidar::{OutGrid, PointOrder};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -239,6 +239,17 @@ pub struct InputBatch {
     pub points: Vec<Vec<[f32; 5]>>,
     /// Images (models with a camera).
     pub images: Option<ImageBatch>,
+    /// The order the LiDAR voxelisation visits the clouds in: [`lidar_order`] in training (BEVFusion's
+    /// `PointShuffle`; only VoxelNet reads it), as given at evaluation.
+    pub lidar_order: PointOrder,
+}
+
+/// The point order of training batch `index` of `epoch`: a seeded shuffle with its own seed, so the batch
+/// generator's draws are those of a run without it.
+pub fn lidar_order(seed: u64, epoch: u64, index: u64) -> PointOrder {
+    PointOrder::Shuffled {
+        seed: calico_train::derive_seed(seed, &[0xF17E, 0x5A0F, epoch, index]),
+    }
 }
 
 /// One typed training batch.
@@ -324,6 +335,7 @@ pub fn build_batch<S: LabelSource>(
             tokens,
             points,
             images: ImageBatch::stack(images)?,
+            lidar_order: lidar_order(cfg.seed, epoch, index),
         },
         boxes,
         map,
@@ -424,7 +436,7 @@ pub fn gt_boxes(sample: &Sample, aug: &BevAugmentation, model: &BevFusionConfig)
 
 fn model_range(model: &BevFusionConfig) -> Result<([f32; 2], [f32; 2])> {
     if let Some(l) = &model.lidar {
-        return Ok((l.voxelize.x_range_m, l.voxelize.y_range_m));
+        return Ok(l.xy_range_m()?);
     }
     if let Some(c) = &model.camera {
         let g = &c.vtransform.grid;
@@ -529,5 +541,6 @@ pub fn eval_input(samples: &[Sample], cfg: &FinetuneConfig) -> Result<InputBatch
         tokens: samples.iter().map(|s| s.token.clone()).collect(),
         points,
         images,
+        lidar_order: PointOrder::AsGiven,
     })
 }

@@ -69,12 +69,12 @@ pub use calico_models::model::{CAMERA_PREFIX, LIDAR_PREFIX};
 pub use calico_train::{Existing, Observer, Preset, RunOptions, Silent};
 pub use config::{
     EvalConfig, FinetuneConfig, FinetuneDataConfig, TINY_DETECTION_HEAD, TINY_FUSER_INIT, Task, TrainConfig,
-    WAYMO_Z_RANGE_M, head_num_classes, modality_name, parse_modality, set_detection_head, set_num_classes,
-    set_task_heads, tiny_map_grid, tiny_model,
+    WAYMO_Z_RANGE_M, head_num_classes, modality_name, parse_modality, set_detection_head, set_lidar_encoder,
+    set_num_classes, set_task_heads, tiny_map_grid, tiny_model, voxelnet_preset,
 };
 pub use data::{
     FinetuneData, ImageBatch, InputBatch, LabelSource, TrainBatch, augmented_points, batch_rng, build_batch,
-    class_index, dataset_spec, epoch_order, eval_input, gt_boxes, load_options, map_target, schedule_steps,
+    class_index, dataset_spec, epoch_order, eval_input, gt_boxes, lidar_order, load_options, map_target, schedule_steps,
     steps_per_epoch,
 };
 pub use error::{Error, Result};

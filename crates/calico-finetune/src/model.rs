@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use calico_models::camera::CameraEncoderConfig;
 use calico_models::config::Modality;
-use calico_models::lidar::LidarEncoderConfig;
+use calico_models::lidar::{LidarEncoderConfig, LidarPoints};
 use calico_models::model::{BevFusion, BevFusionInput, BevFusionOutput, CAMERA_PREFIX, LIDAR_PREFIX};
 use calico_train::{ExportedPart, Exports, LoadedCheckpoint, named_vars};
 use candle_core::{DType, Device, Tensor};
@@ -92,7 +92,10 @@ impl Network {
         };
         let has_lidar = self.model.lidar_encoder().is_some();
         let inp = BevFusionInput {
-            points: has_lidar.then_some(refs.as_slice()),
+            points: has_lidar.then_some(LidarPoints {
+                clouds: refs.as_slice(),
+                order: input.lidar_order,
+            }),
             images: images.as_ref(),
             camera_geometry: input.images.as_ref().map(|im| &im.geometry),
         };

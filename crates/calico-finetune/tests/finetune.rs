@@ -1,5 +1,6 @@
 //! End-to-end tests on a very small synthetic world: encoder loading from a pre-training checkpoint, the
-//! label fraction, determinism and exact resume, a fine-tune that learns, the submission, and segmentation.
+//! label fraction, determinism and exact resume, a fine-tune that learns, the submission, and segmentation; a
+//! VoxelNet LiDAR branch (gradients with either head, init from a VoxelNet pre-training run).
 
 use calico_train::RunConfig as _;
 use std::path::Path;
@@ -10,8 +11,9 @@ use calico_finetune::{
     CAMERA_PREFIX, Error, FinetuneConfig, FinetuneData, FinetunedModel, LIDAR_PREFIX, Network, Preset,
     RunOptions, Silent, Task, build_batch, label_detections, load_init, schedule_steps,
 };
-use calico_models::config::Modality;
-use calico_models::lidar::LidarEncoder;
+use calico_models::config::{DetectionHeadKind, Modality};
+use calico_models::lidar::{LidarBackbone, LidarEncoder, PointOrder};
+use calico_models::model::BevFusionTargets;
 use calico_models::model::seeded_var_builder;
 use calico_pretrain::PretrainConfig;
 use calico_train::{CheckpointMeta, LoadedCheckpoint, RngState, named_vars, save_checkpoint};
@@ -476,4 +478,82 @@ fn the_fine_tune_network_starts_with_the_fuser_its_config_names() {
             }
         }
     }
+}
+
+/// `small` with the tiny VoxelNet as the LiDAR branch (`cargo xtask finetune --lidar voxelnet`).
+fn small_voxelnet(head: DetectionHeadKind) -> FinetuneConfig {
+    let mut cfg = small(Task::Detection, Modality::Lidar);
+    cfg.set_lidar_backbone(Preset::Tiny, LidarBackbone::VoxelNet);
+    cfg.set_detection_head(Preset::Tiny, head);
+    cfg.validate().unwrap();
+    cfg
+}
+
+#[test]
+fn a_voxelnet_finetune_step_reaches_every_variable_with_either_head() {
+    for head in [DetectionHeadKind::TransFusion, DetectionHeadKind::CenterPoint] {
+        let cfg = small_voxelnet(head);
+        let net = Network::new(&cfg).unwrap();
+        assert_eq!(net.model.head_grid().nx, 64, "the 64 x 64 VoxelNet cells at the tiny decoder's stride 1");
+        let data = FinetuneData::open(&cfg).unwrap();
+        let batch = build_batch(&data, &cfg, 0).unwrap();
+        assert!(matches!(batch.input.lidar_order, PointOrder::Shuffled { .. }));
+        assert!(batch.boxes.iter().any(|b| !b.is_empty()), "the batch has boxes");
+        let out = net.forward(&batch.input, true).unwrap();
+        let targets = BevFusionTargets {
+            boxes: Some(batch.boxes.as_slice()),
+            map: None,
+        };
+        let loss = net.model.loss(&out, &targets).unwrap().total;
+        let grads = loss.backward().unwrap();
+        let missing = calico_models::nn::vars_without_gradient(&net.varmap, &grads).unwrap();
+        assert!(missing.is_empty(), "{head:?}: no gradient for {missing:?}");
+        let sparse = named_vars(&net.varmap)
+            .iter()
+            .filter(|(n, _)| n.starts_with("encoders.lidar.backbone.encoder_layers."))
+            .count();
+        assert!(sparse > 10, "{head:?}: {sparse} sparse-encoder variables");
+    }
+}
+
+#[test]
+fn a_voxelnet_finetune_starts_from_a_voxelnet_pretraining_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut pre = PretrainConfig::tiny()
+        .with_overrides(&[
+            "method=\"prc\"",
+            "sampler.n_rich=32",
+            "sampler.n_less=32",
+            "head.hidden_dim=32",
+            "head.out_dim=16",
+            "prc.epochs=1",
+            "prc.max_steps=2",
+        ])
+        .unwrap();
+    pre.set_lidar_backbone(Preset::Tiny, LidarBackbone::VoxelNet);
+    pre.data.root = dataset().to_path_buf();
+    pre.data.pool_cache = Some(tmp.path().join("pool"));
+    let run = tmp.path().join("pretrain-prc-voxelnet");
+    let s = calico_pretrain::run(&pre, &run, &calico_pretrain::RunOptions::default(), &mut Silent).unwrap();
+    assert_eq!(s.stages[0].end_step, 2);
+    // `--lidar voxelnet` gives the fine-tune preset the pre-training preset's encoder, so the run loads.
+    let mut cfg = FinetuneConfig::preset(Preset::Tiny, Task::Detection, Modality::Lidar).unwrap();
+    cfg.set_lidar_backbone(Preset::Tiny, LidarBackbone::VoxelNet);
+    assert_eq!(cfg.model.lidar.as_ref(), Some(&pre.lidar));
+    cfg.data = small(Task::Detection, Modality::Lidar).data;
+    cfg.validate().unwrap();
+    let net = Network::new(&cfg).unwrap();
+    let report = load_init(&net, &cfg, &run).unwrap();
+    let ckpt = LoadedCheckpoint::read(&s.stages[0].checkpoint, &Device::Cpu).unwrap();
+    let mut loaded = 0;
+    for (name, var) in named_vars(&net.varmap).into_iter().filter(|(n, _)| n.starts_with(LIDAR_PREFIX)) {
+        let saved = ckpt.tensor(&format!("model.{name}")).unwrap();
+        assert_eq!(values(var.as_tensor()), values(saved), "{name}");
+        loaded += 1;
+    }
+    assert!(loaded > 20 && report.loaded[0].tensors == loaded, "{loaded} {report:?}");
+    // A PointPillars fine-tune refuses the VoxelNet run.
+    let pillars = FinetuneConfig::preset(Preset::Tiny, Task::Detection, Modality::Lidar).unwrap();
+    let err = load_init(&Network::new(&pillars).unwrap(), &pillars, &run).unwrap_err();
+    assert!(err.to_string().contains("LiDAR encoder config differs"), "{err}");
 }

@@ -13,7 +13,7 @@ mod common;
 use std::time::Instant;
 
 use calico_models::config::BevFusionConfig;
-use calico_models::lidar::{LidarEncoder, LidarEncoderConfig};
+use calico_models::lidar::{LidarEncoderConfig, PillarEncoder};
 use calico_models::model::{BevFusion, BevFusionInput, BevFusionTargets, seeded_var_builder};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
@@ -32,7 +32,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 fn bench_encoder(name: &str, cfg: &LidarEncoderConfig, steps: usize) -> calico_models::Result<()> {
     let dev = Device::Cpu;
     let vm = VarMap::new();
-    let enc = LidarEncoder::new(
+    let enc = PillarEncoder::new(
         cfg,
         seeded_var_builder(&vm, 0, DType::F32, &dev)
             .pp("encoders")
@@ -94,7 +94,7 @@ fn bench_detector(name: &str, cfg: &BevFusionConfig, steps: usize, train: bool) 
     let batch = [pts.as_slice()];
     let gt = [gts];
     let input = BevFusionInput {
-        points: Some(&batch),
+        points: Some(calico_models::lidar::LidarPoints::as_given(&batch)),
         images: None,
         camera_geometry: None,
     };
@@ -245,9 +245,9 @@ fn dump_tiny_inputs(dir: &std::path::Path) -> calico_models::Result<()> {
     let vm = VarMap::new();
     let model = BevFusion::new(&cfg, seeded_var_builder(&vm, 0, DType::F32, &dev))?;
     let (pts, gts) = synthetic_sweep(2);
-    let enc = model
-        .lidar_encoder()
-        .ok_or_else(|| calico_models::Error::InvalidArgument("no lidar".into()))?;
+    let Some(calico_models::lidar::LidarNet::PointPillars(enc)) = model.lidar_encoder().map(|e| e.net()) else {
+        return Err(calico_models::Error::InvalidArgument("no pillar encoder".into()));
+    };
     let pillars = enc.pillarize(&[pts.as_slice()], &dev)?;
     let grid = model.head_grid();
     let coder = BoxCoder { grid };

@@ -174,7 +174,7 @@ fn full(cfg: &BevFusionConfig, steps: usize) -> calico_models::Result<(Times, us
     });
     let map = map.transpose()?;
     let input = BevFusionInput {
-        points: Some(&batch),
+        points: Some(calico_models::lidar::LidarPoints::as_given(&batch)),
         images: cam.as_ref().map(|c| &c.0),
         camera_geometry: cam.as_ref().map(|c| &c.1),
     };

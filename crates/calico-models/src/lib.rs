@@ -5,11 +5,13 @@
 //!
 //! The model follows BEVFusion (`encoders → fuser → decoder → heads`, docs/method.md §2):
 //!
-//! - [`lidar`]: [`lidar::LidarEncoder`] = pillarisation on the CPU ([`lidar::pillarize`], max points
+//! - [`lidar`]: [`lidar::LidarEncoder`] = PointPillars or VoxelNet (`lidar.backbone`), points in, BEV map out.
+//!   [`lidar::PillarEncoder`] = pillarisation on the CPU ([`lidar::pillarize`], max points
 //!   per pillar, max pillars, PointPillars decoration), [`lidar::PillarFeatureNet`], a differentiable
 //!   scatter to the `[B, C, X, Y]` grid ([`lidar::scatter_to_bev`], `index_add`), then a SECOND
-//!   backbone + SECONDFPN neck ([`lidar::BevBackbone`]). Its output is the LiDAR BEV map that PRC
-//!   contrasts (384 ch on 128×128 @ 0.8 m in the nuScenes preset).
+//!   backbone + SECONDFPN neck ([`lidar::BevBackbone`]); [`lidar::VoxelNetEncoder`] = hard voxels, mean VFE,
+//!   sparse 3-D convolutions, SECOND + SECONDFPN. Its output is the LiDAR BEV map that PRC
+//!   contrasts (384 ch on 128×128 @ 0.8 m in the nuScenes PointPillars preset).
 //! - [`camera`]: [`camera::CameraEncoder`] = ResNet-18/50 or Swin-T, `GeneralizedLSSFPN`, and the
 //!   LSS view transform (depth bins, frustum geometry that undoes the image augmentation and applies
 //!   the BEV augmentation, BEV pooling: on the CPU one fused lift + pool custom op, elsewhere an
@@ -44,6 +46,7 @@
 //!
 //! ```
 //! use calico_models::config::BevFusionConfig;
+//! use calico_models::lidar::LidarPoints;
 //! use calico_models::model::{BevFusion, BevFusionInput, seeded_var_builder};
 //! use candle_core::{DType, Device};
 //! use candle_nn::VarMap;
@@ -60,7 +63,7 @@
 //! // x, y, z (m, LiDAR frame), intensity, time lag (s).
 //! let points: Vec<[f32; 5]> = (0..200).map(|i| [0.1 * i as f32 - 10.0, 2.0, -1.0, 0.5, 0.0]).collect();
 //! let batch = [points.as_slice()];
-//! let out = model.forward_t(&BevFusionInput { points: Some(&batch), images: None, camera_geometry: None }, &dev, false)?;
+//! let out = model.forward_t(&BevFusionInput { points: Some(LidarPoints::as_given(&batch)), images: None, camera_geometry: None }, &dev, false)?;
 //! // 96-channel LiDAR BEV on 32×32 cells of 0.8 m, in the [B, C, X, Y] layout.
 //! assert_eq!(out.lidar_bev.as_ref().map(|t| t.dims().to_vec()), Some(vec![1, 96, 32, 32]));
 //! assert_eq!(model.head_grid().nx, 32);

@@ -18,7 +18,7 @@ use crate::heads::{
     BevSegmentationHead, CenterPointHead, CenterPointTaskOutput, Detection, GtBox, TransFusionHead,
     TransFusionOutput,
 };
-use crate::lidar::{LidarEncoder, OutGrid, POINT_DIMS};
+use crate::lidar::{LidarEncoder, LidarPoints, OutGrid};
 use crate::{Error, Result};
 
 /// Prefix of the LiDAR encoder's variables (BEVFusion's checkpoint keys).
@@ -32,8 +32,9 @@ pub const FUSER_WEIGHT: &str = "fuser.0.weight";
 /// Sensor inputs of a batch.
 #[derive(Debug, Clone, Copy)]
 pub struct BevFusionInput<'a> {
-    /// One point cloud per sample (x, y, z, intensity, time lag), in the (augmented) LiDAR frame.
-    pub points: Option<&'a [&'a [[f32; POINT_DIMS]]]>,
+    /// One point cloud per sample (x, y, z, intensity, time lag), in the (augmented) LiDAR frame, and the
+    /// order the voxelisation visits them in (a seeded shuffle in training, as BEVFusion's `PointShuffle`).
+    pub points: Option<LidarPoints<'a>>,
     /// Normalised images `(b, n_cam, 3, h, w)`.
     pub images: Option<&'a Tensor>,
     /// Camera calibration and augmentation of every image.
@@ -232,7 +233,7 @@ impl BevFusion {
         &self.cfg
     }
 
-    /// The LiDAR encoder, if any (the module PRC pre-trains).
+    /// The LiDAR encoder, if any (the module PRC pre-trains): PointPillars or VoxelNet.
     pub fn lidar_encoder(&self) -> Option<&LidarEncoder> {
         self.lidar.as_ref()
     }
@@ -250,7 +251,7 @@ impl BevFusion {
     /// Runs encoders, fuser, decoder and heads.
     pub fn forward_t(&self, input: &BevFusionInput, dev: &Device, train: bool) -> Result<BevFusionOutput> {
         let lidar_bev = match (&self.lidar, input.points) {
-            (Some(enc), Some(points)) => Some(enc.encode_points(points, dev, train)?),
+            (Some(enc), Some(points)) => Some(enc.encode(points, dev, train)?),
             (Some(_), None) => return Err(Error::InvalidArgument("model input: points missing".into())),
             (None, _) => None,
         };

@@ -65,7 +65,7 @@ fn lidar_model_step(cfg: &BevFusionConfig) {
     let (pts2, gts2) = synthetic_frame(6, 12.8);
     let batch = [pts.as_slice(), pts2.as_slice()];
     let input = BevFusionInput {
-        points: Some(&batch),
+        points: Some(calico_models::lidar::LidarPoints::as_given(&batch)),
         images: None,
         camera_geometry: None,
     };
@@ -150,7 +150,7 @@ fn tiny_fusion_with_map_head_every_var() {
     let (pts, gts) = synthetic_frame(8, 30.0);
     let batch = [pts.as_slice()];
     let input = BevFusionInput {
-        points: Some(&batch),
+        points: Some(calico_models::lidar::LidarPoints::as_given(&batch)),
         images: Some(&images),
         camera_geometry: Some(&geom),
     };
@@ -228,7 +228,7 @@ fn safetensors_round_trip() {
     let (pts, _) = synthetic_frame(9, 6.4);
     let batch = [pts.as_slice()];
     let input = BevFusionInput {
-        points: Some(&batch),
+        points: Some(calico_models::lidar::LidarPoints::as_given(&batch)),
         images: None,
         camera_geometry: None,
     };

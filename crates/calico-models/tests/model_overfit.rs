@@ -35,7 +35,7 @@ fn tiny_detector_overfits_one_frame() {
     let batch = [points.as_slice()];
     let gt = [gts.clone()];
     let input = BevFusionInput {
-        points: Some(&batch),
+        points: Some(calico_models::lidar::LidarPoints::as_given(&batch)),
         images: None,
         camera_geometry: None,
     };

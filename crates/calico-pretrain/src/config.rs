@@ -14,7 +14,7 @@ use calico_data::DatasetKind;
 use calico_geometry::BevAugmentationConfig;
 use calico_geometry::camera::{ImageAugMode, ImageAugmentationConfig};
 use calico_models::camera::CameraEncoderConfig;
-use calico_models::lidar::LidarEncoderConfig;
+use calico_models::lidar::{LidarBackbone, LidarEncoderConfig, VoxelNetConfig};
 use calico_models::model::{CAMERA_PREFIX, LIDAR_PREFIX};
 use calico_train::{AdamWConfig, CosineSchedule};
 use calico_train::{DeviceSpec, Preset};
@@ -397,9 +397,22 @@ impl PretrainConfig {
         cfg.data.format = kind;
         if kind == DatasetKind::Waymo {
             cfg.pooling = crate::regions::default_pooling(kind);
-            cfg.lidar.voxelize.z_range_m = [-2.0, 4.0];
+            cfg.lidar.set_z_range_m([-2.0, 4.0]);
         }
         cfg
+    }
+
+    /// Switches the LiDAR encoder (`lidar.backbone`) of every stage, the frozen teacher of RAD and BEVDistill
+    /// included: VoxelNet is the `preset`'s ([`VoxelNetConfig::tiny_wide`]: 32 channels on 64 x 64 cells of
+    /// 1.6 m; [`VoxelNetConfig::nuscenes`]: BEVFusion's voxelnet_0p075), on the pillars' z range (the
+    /// dataset's); PointPillars drops the `lidar.voxelnet` section. The projection heads follow the encoder's
+    /// channels.
+    pub fn set_lidar_backbone(&mut self, preset: Preset, backbone: LidarBackbone) {
+        let voxelnet = match preset {
+            Preset::Tiny => VoxelNetConfig::tiny_wide(),
+            Preset::Nuscenes => VoxelNetConfig::nuscenes(),
+        };
+        self.lidar.set_backbone(backbone, voxelnet);
     }
 
     /// The stage config that drives `stage`.
@@ -505,6 +518,14 @@ impl calico_train::RunConfig for PretrainConfig {
         self.pooling.validate()?;
         self.loss.validate()?;
         self.camera.validate()?;
+        if self.lidar.backbone == LidarBackbone::VoxelNet && self.lidar.voxelnet.is_none() {
+            return bad(
+                "lidar.backbone = \"voxelnet\" needs a lidar.voxelnet section (`cargo xtask pretrain --lidar \
+                 voxelnet` writes the preset's)"
+                    .into(),
+            );
+        }
+        self.lidar.out_grid()?;
         self.check_distillation_grids()
     }
 }

@@ -13,6 +13,7 @@ use calico_data::{
     AnyDataset, CameraFrame, DatasetKind, DatasetSpec, LoadOptions, SceneDataset, open_dataset,
 };
 use calico_geometry::{BevAugmentation, Box3d};
+use calico_models::lidar::PointOrder;
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -193,6 +194,17 @@ pub struct Batch {
     pub scenes: Vec<SceneItem>,
     /// Images (stages that need them).
     pub images: Option<ImageBatch>,
+    /// The order the LiDAR voxelisation visits every cloud of the batch in: a shuffle seeded by
+    /// [`lidar_order`] (BEVFusion's `PointShuffle`; only VoxelNet reads it).
+    pub lidar_order: PointOrder,
+}
+
+/// The point order of batch `index` of `epoch` in `stage`: a seeded shuffle, from its own seed (the batch
+/// generator's draws are unchanged).
+pub fn lidar_order(seed: u64, stage: Stage, epoch: u64, index: u64) -> PointOrder {
+    PointOrder::Shuffled {
+        seed: calico_train::derive_seed(seed, &[stage.id(), 0x5A0F, epoch, index]),
+    }
 }
 
 /// The generator of batch `index` of `epoch` in `stage` ([`calico_train::batch_rng`] on the stage's tag).
@@ -238,6 +250,7 @@ pub fn build_batch(data: &PretrainData, cfg: &PretrainConfig, stage: Stage, step
         index,
         scenes,
         images,
+        lidar_order: lidar_order(cfg.seed, stage, epoch, index),
     })
 }
 
@@ -284,11 +297,11 @@ fn build_scene(
             .iter()
             .map(|&i| xy_of(&kf.points[i as usize]))
             .collect();
-        let v = &cfg.lidar.voxelize;
+        let (x_range_m, y_range_m) = cfg.lidar.xy_range_m()?;
         random_grid_regions(
             &xy,
-            v.x_range_m,
-            v.y_range_m,
+            x_range_m,
+            y_range_m,
             cfg.loss.plrc_grid.cells_per_axis,
             rng.next_u64(),
         )?

@@ -9,7 +9,7 @@ use std::path::Path;
 
 use calico_contrast::{BevFrame, ProjectionHead, ProjectionHeadConfig, foreground_weights};
 use calico_models::camera::{CameraEncoder, CameraGeometry};
-use calico_models::lidar::LidarEncoder;
+use calico_models::lidar::{LidarEncoder, LidarPoints, PointOrder};
 use calico_models::model::seeded_var_builder;
 use calico_train::LoadedCheckpoint;
 use candle_core::{DType, Device, Tensor};
@@ -41,8 +41,8 @@ impl LidarBranch {
         })
     }
 
-    fn bev(&self, clouds: &[&[[f32; 5]]], dev: &Device, train: bool) -> Result<Tensor> {
-        Ok(self.encoder.encode_points(clouds, dev, train)?)
+    fn bev(&self, clouds: &[&[[f32; 5]]], order: PointOrder, dev: &Device, train: bool) -> Result<Tensor> {
+        Ok(self.encoder.encode(LidarPoints { clouds, order }, dev, train)?)
     }
 
     fn embed(&self, bev: &Tensor, batch_index: &[u32], xy: &[[f32; 2]], train: bool) -> Result<Tensor> {
@@ -249,7 +249,7 @@ impl StageModel {
             .map(|s| s.views[0].points.as_slice())
             .collect();
         clouds.extend(batch.scenes.iter().map(|s| s.views[1].points.as_slice()));
-        let bev = lidar.bev(&clouds, &self.device, true)?; // (2b, c, x, y): both views through one encoder
+        let bev = lidar.bev(&clouds, batch.lidar_order, &self.device, true)?; // (2b, c, x, y): both views through one encoder
         let (mut bidx, mut xy) = (Vec::new(), Vec::new());
         let first = Self::points_of(batch, 0, 0, &mut bidx, &mut xy);
         let second = Self::points_of(batch, 1, b as u32, &mut bidx, &mut xy);
@@ -321,7 +321,10 @@ impl StageModel {
             .iter()
             .map(|s| s.views[0].points.as_slice())
             .collect();
-        Ok((teacher, teacher.bev(&clouds, &self.device, false)?.detach()))
+        Ok((
+            teacher,
+            teacher.bev(&clouds, batch.lidar_order, &self.device, false)?.detach(),
+        ))
     }
 
     fn rad_loss(&self, batch: &Batch) -> Result<Tensor> {

@@ -1,12 +1,13 @@
 //! End-to-end tests on a very small synthetic world: a 2-step smoke run of every stage, exact resume, the NaN
-//! guard, data-worker independence and config strictness.
+//! guard, data-worker independence and config strictness, with PointPillars and with VoxelNet.
 
 use calico_train::RunConfig as _;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
+use calico_models::lidar::LidarBackbone;
 use calico_pretrain::{
-    Error, Method, PhaseOutcome, PretrainConfig, PretrainData, RunOptions, Silent, Stage, build_batch,
+    Error, Method, PhaseOutcome, Preset, PretrainConfig, PretrainData, RunOptions, Silent, Stage, build_batch,
 };
 use calico_train::LoadedCheckpoint;
 use candle_core::Device;
@@ -120,8 +121,8 @@ fn calico_runs_prc_then_rad_and_writes_the_run_folder() {
     );
 }
 
-#[test]
-fn every_baseline_stage_takes_two_steps() {
+/// Runs every baseline method of `config` for its two steps per stage.
+fn every_baseline_takes_two_steps(config: fn(Method) -> PretrainConfig) {
     for method in [
         Method::PointContrast,
         Method::PlrcGrid,
@@ -139,23 +140,23 @@ fn every_baseline_stage_takes_two_steps() {
 }
 
 #[test]
-fn stop_after_k_steps_and_resume_gives_the_weights_of_2k_steps() {
-    let cfg = PretrainConfig {
-        method: Method::Prc,
-        ..config(Method::Prc)
-    }
-    .with_overrides(&["prc.batch_size=1", "prc.epochs=1", "data.workers=2"])
-    .unwrap();
+fn every_baseline_stage_takes_two_steps() {
+    every_baseline_takes_two_steps(config);
+}
+
+/// Runs the PRC stage of `cfg` (4 steps) straight and as 2 steps, stop, resume; checks that both end with the
+/// same weights (and that the last two steps changed them); returns the split run's folder.
+fn resume_equals_straight(cfg: &PretrainConfig) -> (tempfile::TempDir, PathBuf) {
     let (_a, straight) = run_dir("straight");
-    let s = calico_pretrain::run(&cfg, &straight, &RunOptions::default(), &mut Silent).unwrap();
+    let s = calico_pretrain::run(cfg, &straight, &RunOptions::default(), &mut Silent).unwrap();
     assert_eq!(s.stages[0].end_step, 4);
 
-    let (_b, split) = run_dir("split");
+    let (keep, split) = run_dir("split");
     let stop = RunOptions {
         stop_at_step: Some(2),
         ..RunOptions::default()
     };
-    let first = calico_pretrain::run(&cfg, &split, &stop, &mut Silent).unwrap();
+    let first = calico_pretrain::run(cfg, &split, &stop, &mut Silent).unwrap();
     assert!(first.stopped);
     assert_eq!(
         (first.stages[0].outcome, first.stages[0].end_step),
@@ -170,6 +171,18 @@ fn stop_after_k_steps_and_resume_gives_the_weights_of_2k_steps() {
     assert_eq!(a.len(), b.len());
     assert!(a == b, "resumed weights differ from the uninterrupted run");
     assert!(a != halfway, "the last two steps changed nothing");
+    (keep, split)
+}
+
+#[test]
+fn stop_after_k_steps_and_resume_gives_the_weights_of_2k_steps() {
+    let cfg = PretrainConfig {
+        method: Method::Prc,
+        ..config(Method::Prc)
+    }
+    .with_overrides(&["prc.batch_size=1", "prc.epochs=1", "data.workers=2"])
+    .unwrap();
+    let (_b, split) = resume_equals_straight(&cfg);
     let steps: Vec<u64> = calico_train::MetricsLog::read_all(&split.join("prc/metrics.jsonl"))
         .unwrap()
         .iter()
@@ -352,4 +365,73 @@ fn lss_geometry_undoes_the_image_augmentation_and_applies_t3() {
         checked > 20,
         "only {checked} points fell inside the augmented images"
     );
+}
+
+/// `config(method)` with the tiny VoxelNet as the LiDAR encoder of every stage (what `cargo xtask pretrain
+/// --lidar voxelnet` sets): 32 channels on the 64 x 64 grid of 1.6 m the camera BEV above is on.
+fn voxel_config(method: Method) -> PretrainConfig {
+    let mut cfg = config(method);
+    cfg.set_lidar_backbone(Preset::Tiny, LidarBackbone::VoxelNet);
+    cfg.validate().unwrap();
+    cfg
+}
+
+#[test]
+fn voxelnet_pretrains_with_prc_and_teaches_rad_through_its_frozen_copy() {
+    let cfg = voxel_config(Method::Calico);
+    assert_eq!(cfg.lidar.out_grid().unwrap().nx, 64);
+    let (_t, dir) = run_dir("calico-voxelnet");
+    let s = calico_pretrain::run(&cfg, &dir, &RunOptions::default(), &mut Silent).unwrap();
+    assert_eq!(s.stages.len(), 2);
+    for stage in &s.stages {
+        assert_eq!((stage.outcome, stage.end_step), (PhaseOutcome::Finished, 2), "{stage:?}");
+        let lines = calico_train::MetricsLog::read_all(&stage.dir.join("metrics.jsonl")).unwrap();
+        assert!(
+            lines.iter().all(|l| l["grad_norm"].as_f64().unwrap() > 0.0 && l["loss"].as_f64().unwrap().is_finite()),
+            "{lines:?}"
+        );
+    }
+    // PRC trained the sparse encoder under BEVFusion's keys; RAD's teacher is rebuilt from it (a pillar teacher
+    // would not find these tensors), and encoders.json exports it with its VoxelNet config.
+    let prc = model_weights(&s.stages[0].checkpoint);
+    let lidar: Vec<&str> = prc
+        .iter()
+        .map(|(k, _)| k.as_str())
+        .filter(|k| k.starts_with("model.encoders.lidar."))
+        .collect();
+    assert!(lidar.contains(&"model.encoders.lidar.backbone.conv_input.0.weight"), "{lidar:?}");
+    assert!(lidar.iter().all(|k| !k.contains("pts_voxel_encoder")), "{lidar:?}");
+    let exports = calico_train::Exports::read(&dir).unwrap();
+    let part = exports.part("encoders.lidar.").unwrap();
+    assert_eq!(part.config["backbone"], "voxelnet");
+    assert!(model_weights(&s.stages[1].checkpoint).iter().all(|(k, _)| !k.starts_with("model.encoders.lidar.")));
+}
+
+#[test]
+fn every_baseline_stage_takes_two_steps_with_voxelnet() {
+    every_baseline_takes_two_steps(voxel_config);
+}
+
+#[test]
+fn a_voxelnet_stage_stopped_and_resumed_equals_an_uninterrupted_one() {
+    let cfg = voxel_config(Method::Prc)
+        .with_overrides(&["prc.batch_size=1", "data.workers=2"])
+        .unwrap();
+    // The shuffle of the voxelisation is a pure function of the batch (and differs between batches).
+    let data = PretrainData::open(&cfg).unwrap();
+    let order = |step| build_batch(&data, &cfg, Stage::Prc, step).unwrap().lidar_order;
+    assert_eq!(order(1), order(1));
+    assert_ne!(order(1), order(2));
+    let (_b, split) = resume_equals_straight(&cfg);
+    let weights = model_weights(&split.join("prc/checkpoints/final.safetensors"));
+    assert!(weights.iter().any(|(k, _)| k.ends_with("backbone.conv_out.0.weight")), "a VoxelNet run");
+}
+
+#[test]
+fn a_voxelnet_backbone_without_its_section_is_refused_with_the_flag_to_use() {
+    let err = config(Method::Prc).with_overrides(&["lidar.backbone=\"voxelnet\""]).unwrap_err();
+    assert!(err.to_string().contains("--lidar voxelnet"), "{err}");
+    let mut back = voxel_config(Method::Prc);
+    back.set_lidar_backbone(Preset::Tiny, LidarBackbone::PointPillars);
+    assert_eq!(back, config(Method::Prc), "switching back restores the pillar config");
 }

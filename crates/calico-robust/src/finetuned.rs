@@ -125,8 +125,9 @@ impl Detector for FinetunedDetector {
         self.model.predict(samples).map_err(model_err(&self.name))
     }
 
-    /// The LiDAR branch's pillarisation of the sweep as evaluation feeds it (identity augmentation: the
-    /// points in `sample.lidar.points` order); `None` for a camera-only model.
+    /// The points the LiDAR branch's voxelisation (pillars or VoxelNet's hard voxels) keeps of the sweep as
+    /// evaluation feeds it (identity augmentation: the points in `sample.lidar.points` order); `None` for a
+    /// camera-only model.
     fn kept_points(&self, sample: &Sample) -> Result<Option<Vec<bool>>> {
         let Some(lidar) = &self.model.config().model.lidar else {
             return Ok(None);
@@ -137,7 +138,7 @@ impl Detector for FinetunedDetector {
             .iter()
             .map(|p| [p.x_m, p.y_m, p.z_m, p.intensity, p.time_lag_s])
             .collect();
-        let kept = calico_models::lidar::kept_points(&lidar.voxelize, &points).map_err(|e| Error::Model {
+        let kept = lidar.kept_points(&points, false).map_err(|e| Error::Model {
             model: self.name.clone(),
             reason: e.to_string(),
         })?;

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use calico_finetune::{FinetuneConfig, Preset, Task};
 use calico_models::config::{DetectionHeadKind, Modality};
-use calico_models::lidar::OutGrid;
+use calico_models::lidar::{LidarBackbone, OutGrid};
 use calico_pretrain::{Method, PretrainConfig};
 use calico_sim::config::CarPaint;
 use calico_train::RunConfig as _;
@@ -208,6 +208,14 @@ pub struct TableConfig {
     /// TransFusion, so that is what a missing key means).
     #[serde(default = "transfusion")]
     pub det_head: DetectionHeadKind,
+    /// The LiDAR encoder of every pre-training run and cell (`pointpillars`, the default and what a table folder
+    /// written before this key existed used, or `voxelnet`: the tiny VoxelNet on the table's 64 x 64 grid).
+    #[serde(default, skip_serializing_if = "is_pointpillars")]
+    pub lidar: LidarBackbone,
+}
+
+fn is_pointpillars(b: &LidarBackbone) -> bool {
+    *b == LidarBackbone::PointPillars
 }
 
 fn transfusion() -> DetectionHeadKind {
@@ -274,6 +282,7 @@ impl TableConfig {
             rows: Row::ALL.to_vec(),
             tasks: vec![Task::Detection, Task::Segmentation],
             det_head: calico_finetune::TINY_DETECTION_HEAD,
+            lidar: LidarBackbone::PointPillars,
         }
     }
 
@@ -358,7 +367,9 @@ impl TableConfig {
         let mut sets = self.pretrain_overrides.clone();
         sets.push(format!("method=\"{}\"", method.name()));
         sets.push(format!("seed={}", self.pretrain_seed));
-        let mut cfg = PretrainConfig::tiny().with_overrides(&sets)?;
+        let mut base = PretrainConfig::tiny();
+        base.set_lidar_backbone(Preset::Tiny, self.lidar);
+        let mut cfg = base.with_overrides(&sets)?;
         cfg.data.root = out.join("world-train");
         Ok(cfg)
     }
@@ -380,9 +391,7 @@ impl TableConfig {
             calico_train::config::with_overrides(&cfg, &self.finetune_overrides, |_| Ok::<(), Error>(()))?;
         // The encoders are exactly the pre-training runs' (same config object), whatever the row.
         let pre = self.pretrain_config(Method::Calico, out)?;
-        if cfg.model.lidar.is_some() {
-            cfg.model.lidar = Some(pre.lidar.clone());
-        }
+        calico_finetune::set_lidar_encoder(&mut cfg.model, pre.lidar.clone());
         if cfg.model.camera.is_some() {
             cfg.model.camera = Some(pre.camera.clone());
         }
@@ -455,6 +464,30 @@ impl calico_train::RunConfig for TableConfig {
 mod tests {
     use super::*;
     use calico_finetune::tiny_model;
+
+    #[test]
+    fn a_voxelnet_table_pretrains_and_fine_tunes_one_voxelnet_encoder() {
+        let table = TableConfig {
+            lidar: LidarBackbone::VoxelNet,
+            ..TableConfig::quick()
+        };
+        assert!(!table.shares_runs_with(&TableConfig::quick()));
+        let out = Path::new("runs/t");
+        let pre = table.pretrain_config(Method::Calico, out).unwrap();
+        assert_eq!(pre.lidar.backbone, LidarBackbone::VoxelNet);
+        for row in [Row::Prc, Row::Calico] {
+            for task in [Task::Detection, Task::Segmentation] {
+                let cell = table.finetune_config(out, row, task, 0.5, 0).unwrap();
+                assert_eq!(cell.model.lidar.as_ref(), Some(&pre.lidar), "{row:?} {task:?}");
+                let model = calico_finetune::Network::new(&cell);
+                assert!(model.is_ok(), "{row:?} {task:?}: {:?}", model.err());
+            }
+        }
+        // An old table folder's config (no `lidar` key) reads as PointPillars.
+        use calico_train::RunConfig as _;
+        let text = TableConfig::quick().to_toml().unwrap();
+        assert!(!text.contains("lidar = "), "{text}");
+    }
 
     #[test]
     fn switching_a_table_cell_to_camera_only_keeps_its_bev_geometry() {

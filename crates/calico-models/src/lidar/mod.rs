@@ -1,7 +1,8 @@
 //! The LiDAR BEV encoder: PointPillars pillarisation + PillarFeatureNet + scatter, then a SECOND
 //! backbone and SECONDFPN neck (BEVFusion `configs/nuscenes/det/.../lidar/pointpillars.yaml`).
 //! The VoxelNet encoder of `voxelnet_0p075` (sparse 3-D convolutions) is [`VoxelNetEncoder`]; a config picks one
-//! with [`LidarEncoderConfig::backbone`].
+//! with [`LidarEncoderConfig::backbone`], and [`LidarEncoder`] is either, behind one `encode` (points → BEV map)
+//! that the model, the pre-training stages and fine-tuning call. [`PillarEncoder`] is the pillar one.
 //!
 //! The encoder output is the LiDAR BEV map that PRC contrasts (docs/method.md §2.3, §11 choice 10): in the
 //! nuScenes preset 384 channels on a 128×128 grid of 0.8 m cells.
@@ -31,7 +32,7 @@ pub use second::{Second, SecondConfig, SecondFpn, SecondFpnConfig};
 pub use segment_max::segment_max;
 pub use voxelnet::{
     HardVoxelConfig, SparseEncoder, SparseEncoderConfig, VoxelBatch, VoxelNetConfig, VoxelNetEncoder,
-    hard_voxelize,
+    hard_voxel_kept_points, hard_voxelize,
 };
 
 use candle_core::{Device, Tensor};
@@ -111,6 +112,30 @@ pub enum LidarBackbone {
     VoxelNet,
 }
 
+impl LidarBackbone {
+    /// The config and command-line name (`pointpillars`, `voxelnet`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::PointPillars => "pointpillars",
+            Self::VoxelNet => "voxelnet",
+        }
+    }
+}
+
+impl std::str::FromStr for LidarBackbone {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "pointpillars" => Ok(Self::PointPillars),
+            "voxelnet" => Ok(Self::VoxelNet),
+            other => Err(Error::InvalidArgument(format!(
+                "unknown lidar backbone {other:?} (expected pointpillars or voxelnet)"
+            ))),
+        }
+    }
+}
+
 /// LiDAR encoder configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -169,8 +194,54 @@ impl LidarEncoderConfig {
         }
     }
 
-    /// Channels of the encoder output.
+    /// The config of the VoxelNet encoder ([`LidarEncoderConfig::voxelnet`]); an error when it is missing.
+    pub fn voxelnet_config(&self) -> Result<&VoxelNetConfig> {
+        self.voxelnet.as_ref().ok_or_else(|| {
+            Error::InvalidArgument("lidar.backbone = \"voxelnet\" needs a lidar.voxelnet section".into())
+        })
+    }
+
+    /// Switches the backbone: `voxelnet` becomes `Some(voxelnet)` with its z range set to the pillars' (the
+    /// dataset's frame, e.g. Waymo's vehicle frame) for [`LidarBackbone::VoxelNet`], `None` for PointPillars.
+    pub fn set_backbone(&mut self, backbone: LidarBackbone, mut voxelnet: VoxelNetConfig) {
+        self.backbone = backbone;
+        voxelnet.voxelize.range_m[2] = self.voxelize.z_range_m;
+        self.voxelnet = (backbone == LidarBackbone::VoxelNet).then_some(voxelnet);
+    }
+
+    /// Sets the z range of the points both encoders keep (the pillars' and, if present, the voxels').
+    pub fn set_z_range_m(&mut self, z_range_m: [f32; 2]) {
+        self.voxelize.z_range_m = z_range_m;
+        if let Some(v) = self.voxelnet.as_mut() {
+            v.voxelize.range_m[2] = z_range_m;
+        }
+    }
+
+    /// The x and y ranges of the points the chosen encoder reads (m).
+    pub fn xy_range_m(&self) -> Result<([f32; 2], [f32; 2])> {
+        Ok(match self.backbone {
+            LidarBackbone::PointPillars => (self.voxelize.x_range_m, self.voxelize.y_range_m),
+            LidarBackbone::VoxelNet => {
+                let r = &self.voxelnet_config()?.voxelize.range_m;
+                (r[0], r[1])
+            }
+        })
+    }
+
+    /// Which points of one cloud (in the order given) the chosen encoder's voxelisation keeps, as at
+    /// evaluation (`train = false`: the test-time voxel budget of VoxelNet).
+    pub fn kept_points(&self, points: &[[f32; POINT_DIMS]], train: bool) -> Result<Vec<bool>> {
+        match self.backbone {
+            LidarBackbone::PointPillars => kept_points(&self.voxelize, points),
+            LidarBackbone::VoxelNet => hard_voxel_kept_points(&self.voxelnet_config()?.voxelize, points, train),
+        }
+    }
+
+    /// Channels of the encoder output (0 for a VoxelNet geometry that [`VoxelNetEncoder::new`] refuses).
     pub fn out_channels(&self) -> usize {
+        if self.backbone == LidarBackbone::VoxelNet {
+            return self.voxelnet.as_ref().map_or(0, VoxelNetConfig::out_channels);
+        }
         match &self.bev_backbone {
             Some(b) => b.neck.total_out_channels(),
             None => self.pillar_net.out_channels(),
@@ -179,6 +250,9 @@ impl LidarEncoderConfig {
 
     /// Output BEV grid: `(x_range_m, y_range_m, cell_m, nx, ny)`.
     pub fn out_grid(&self) -> Result<OutGrid> {
+        if self.backbone == LidarBackbone::VoxelNet {
+            return self.voxelnet_config()?.out_grid();
+        }
         let stride = match &self.bev_backbone {
             Some(b) => b.output_stride()?,
             None => 1.0,
@@ -213,31 +287,22 @@ pub struct OutGrid {
     pub ny: usize,
 }
 
-/// The LiDAR BEV encoder (`encoders.lidar` in BEVFusion).
+/// The PointPillars encoder (`lidar.backbone = "pointpillars"`).
 #[derive(Debug, Clone)]
-pub struct LidarEncoder {
+pub struct PillarEncoder {
     cfg: LidarEncoderConfig,
     pillar_net: PillarFeatureNet,
     bev_backbone: Option<BevBackbone>,
 }
 
-impl LidarEncoder {
+impl PillarEncoder {
     /// Builds the encoder under `vb` (normally `encoders.lidar`).
     pub fn new(cfg: &LidarEncoderConfig, vb: VarBuilder) -> Result<Self> {
-        match (cfg.backbone, &cfg.voxelnet) {
-            (LidarBackbone::PointPillars, _) => {}
-            (LidarBackbone::VoxelNet, None) => {
-                return Err(Error::InvalidArgument(
-                    "lidar.backbone = \"voxelnet\" needs a lidar.voxelnet section".into(),
-                ));
-            }
-            (LidarBackbone::VoxelNet, Some(_)) => {
-                return Err(Error::InvalidArgument(
-                    "lidar.backbone = \"voxelnet\": build it with VoxelNetEncoder; the BEVFusion model and the \
-                     trainers take pillars only so far"
-                        .into(),
-                ));
-            }
+        if cfg.backbone != LidarBackbone::PointPillars {
+            return Err(Error::InvalidArgument(format!(
+                "the pillar encoder needs lidar.backbone = \"pointpillars\", not {:?} (LidarEncoder builds either)",
+                cfg.backbone
+            )));
         }
         cfg.voxelize.validate()?;
         let pillar_net = PillarFeatureNet::new(&cfg.pillar_net, vb.pp("backbone").pp("pts_voxel_encoder"))?;
@@ -296,5 +361,108 @@ impl LidarEncoder {
     pub fn encode_points(&self, batch: &[&[[f32; POINT_DIMS]]], dev: &Device, train: bool) -> Result<Tensor> {
         let pillars = self.pillarize(batch, dev)?;
         self.forward_t(&pillars, train)
+    }
+}
+
+/// The order in which a voxelisation visits a cloud's points (it keeps the first points of a voxel and the
+/// first voxels of a cloud, so the order decides what is dropped).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum PointOrder {
+    /// The order given (evaluation, and the pillar encoder always).
+    #[default]
+    AsGiven,
+    /// A seeded shuffle of each cloud (BEVFusion's training `PointShuffle`; sample `i` shuffles with
+    /// `seed ^ i`); only VoxelNet's hard voxelisation takes it, pillarisation keeps the order given.
+    Shuffled {
+        /// The batch's shuffle seed (a pure function of the run's seed and the batch).
+        seed: u64,
+    },
+}
+
+impl PointOrder {
+    /// The shuffle seed, `None` for [`PointOrder::AsGiven`].
+    pub fn shuffle_seed(self) -> Option<u64> {
+        match self {
+            PointOrder::AsGiven => None,
+            PointOrder::Shuffled { seed } => Some(seed),
+        }
+    }
+}
+
+/// The LiDAR input of a batch: one point cloud per sample (x, y, z, intensity, time lag) and their order.
+#[derive(Debug, Clone, Copy)]
+pub struct LidarPoints<'a> {
+    /// One cloud per sample, in the (augmented) LiDAR frame.
+    pub clouds: &'a [&'a [[f32; POINT_DIMS]]],
+    /// How the voxelisation visits each cloud.
+    pub order: PointOrder,
+}
+
+impl<'a> LidarPoints<'a> {
+    /// The clouds in the order given.
+    pub fn as_given(clouds: &'a [&'a [[f32; POINT_DIMS]]]) -> Self {
+        LidarPoints {
+            clouds,
+            order: PointOrder::AsGiven,
+        }
+    }
+}
+
+/// The encoder a [`LidarEncoder`] runs.
+#[derive(Debug, Clone)]
+pub enum LidarNet {
+    /// Pillars (`lidar.backbone = "pointpillars"`).
+    PointPillars(Box<PillarEncoder>),
+    /// Sparse voxels (`lidar.backbone = "voxelnet"`).
+    VoxelNet(Box<VoxelNetEncoder>),
+}
+
+/// The LiDAR BEV encoder (`encoders.lidar` in BEVFusion): PointPillars or VoxelNet, as
+/// [`LidarEncoderConfig::backbone`] says, both under BEVFusion's keys of that encoder.
+#[derive(Debug, Clone)]
+pub struct LidarEncoder {
+    cfg: LidarEncoderConfig,
+    net: LidarNet,
+}
+
+impl LidarEncoder {
+    /// Builds the encoder of `cfg.backbone` under `vb` (normally `encoders.lidar`).
+    pub fn new(cfg: &LidarEncoderConfig, vb: VarBuilder) -> Result<Self> {
+        let net = match cfg.backbone {
+            LidarBackbone::PointPillars => LidarNet::PointPillars(Box::new(PillarEncoder::new(cfg, vb)?)),
+            LidarBackbone::VoxelNet => {
+                LidarNet::VoxelNet(Box::new(VoxelNetEncoder::new(cfg.voxelnet_config()?, vb)?))
+            }
+        };
+        Ok(Self {
+            cfg: cfg.clone(),
+            net,
+        })
+    }
+
+    /// The configuration the encoder was built with.
+    pub fn config(&self) -> &LidarEncoderConfig {
+        &self.cfg
+    }
+
+    /// The encoder it runs.
+    pub fn net(&self) -> &LidarNet {
+        &self.net
+    }
+
+    /// Encodes a batch of point clouds into the LiDAR BEV map.
+    ///
+    /// # Shapes
+    /// - output: `(b, out_channels, out_grid.nx, out_grid.ny)`
+    pub fn encode(&self, points: LidarPoints, dev: &Device, train: bool) -> Result<Tensor> {
+        match &self.net {
+            LidarNet::PointPillars(p) => p.encode_points(points.clouds, dev, train),
+            LidarNet::VoxelNet(v) => v.encode_points(points.clouds, dev, train, points.order.shuffle_seed()),
+        }
+    }
+
+    /// [`LidarEncoder::encode`] of the clouds in the order given.
+    pub fn encode_points(&self, batch: &[&[[f32; POINT_DIMS]]], dev: &Device, train: bool) -> Result<Tensor> {
+        self.encode(LidarPoints::as_given(batch), dev, train)
     }
 }

@@ -16,14 +16,14 @@
 //! basic blocks have no key and rebuild the same rulebook per conv; sharing it gives the same numbers), the
 //! strided convs `spconv{i}` and `spconv_down2`.
 
-use calico_sparse::{IndexKey, RulebookCache, SparseConv3d, SparseConvConfig, SparseTensor, SubMConv3d};
+use calico_sparse::{ConvGeometry, IndexKey, RulebookCache, SparseConv3d, SparseConvConfig, SparseTensor, SubMConv3d};
 use candle_core::{Device, Tensor};
 use candle_nn::VarBuilder;
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
-use super::{BevBackbone, BevBackboneConfig, POINT_DIMS};
+use super::{BevBackbone, BevBackboneConfig, OutGrid, POINT_DIMS};
 use crate::nn::{BatchNorm2d, BatchNormConfig};
 use crate::{Error, Result};
 
@@ -78,6 +78,47 @@ pub struct VoxelBatch {
     pub means: Vec<f32>,
 }
 
+/// One cloud's voxels: the sites `(x, y, z)` in creation order and, per point, the voxel it enters.
+struct Assignment {
+    cells: Vec<[i32; 3]>,
+    voxel_of_point: Vec<Option<usize>>,
+}
+
+/// mmcv's hard voxelisation of one cloud visited in `order`: a voxel is made by its first point while fewer
+/// than `max_voxels` exist and takes its first `max_points_per_voxel` points; the rest is dropped.
+fn assign(cfg: &HardVoxelConfig, grid: [usize; 3], points: &[[f32; POINT_DIMS]], order: &[usize], max_voxels: usize) -> Assignment {
+    let mut voxel_of = std::collections::HashMap::new();
+    let (mut cells, mut counts) = (Vec::new(), Vec::<usize>::new());
+    let mut voxel_of_point = vec![None; points.len()];
+    for &i in order {
+        let p = &points[i];
+        let mut c = [0i32; 3];
+        let inside = (0..3).all(|a| {
+            let v = ((p[a] - cfg.range_m[a][0]) / cfg.voxel_m[a]).floor();
+            c[a] = v as i32;
+            v >= 0.0 && (v as usize) < grid[a]
+        });
+        if !inside {
+            continue;
+        }
+        let v = match voxel_of.get(&c) {
+            Some(&v) => v,
+            None if cells.len() < max_voxels => {
+                voxel_of.insert(c, cells.len());
+                cells.push(c);
+                counts.push(0);
+                cells.len() - 1
+            }
+            None => continue,
+        };
+        if counts[v] < cfg.max_points_per_voxel {
+            counts[v] += 1;
+            voxel_of_point[i] = Some(v);
+        }
+    }
+    Assignment { cells, voxel_of_point }
+}
+
 /// Hard-voxelises each sample: points out of range are dropped; a voxel is made by its first point (in point
 /// order, or a seeded shuffle of it: BEVFusion's `PointShuffle` in training) while fewer than `max_voxels`
 /// exist, and keeps its first `max_points_per_voxel` points; each voxel's feature is their mean.
@@ -95,40 +136,28 @@ pub fn hard_voxelize(
         if let Some(seed) = shuffle_seed {
             order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ b as u64));
         }
-        let mut voxel_of = std::collections::HashMap::new();
-        let (mut sums, mut counts): (Vec<[f32; POINT_DIMS]>, Vec<usize>) = (Vec::new(), Vec::new());
+        let a = assign(cfg, grid, points, &order, max_voxels);
+        let (mut sums, mut counts) = (vec![[0f32; POINT_DIMS]; a.cells.len()], vec![0usize; a.cells.len()]);
         for &i in &order {
-            let p = &points[i];
-            let mut c = [b as i32, 0, 0, 0];
-            let inside = (0..3).all(|a| {
-                let v = ((p[a] - cfg.range_m[a][0]) / cfg.voxel_m[a]).floor();
-                c[a + 1] = v as i32;
-                v >= 0.0 && (v as usize) < grid[a]
-            });
-            if !inside {
-                continue;
-            }
-            let v = match voxel_of.get(&c) {
-                Some(&v) => v,
-                None if sums.len() < max_voxels => {
-                    voxel_of.insert(c, sums.len());
-                    coords.push(c);
-                    sums.push([0.0; POINT_DIMS]);
-                    counts.push(0);
-                    sums.len() - 1
-                }
-                None => continue,
-            };
-            if counts[v] < cfg.max_points_per_voxel {
+            if let Some(v) = a.voxel_of_point[i] {
                 counts[v] += 1;
-                sums[v].iter_mut().zip(p).for_each(|(s, x)| *s += x);
+                sums[v].iter_mut().zip(&points[i]).for_each(|(s, x)| *s += x);
             }
         }
+        coords.extend(a.cells.iter().map(|c| [b as i32, c[0], c[1], c[2]]));
         for (s, n) in sums.iter().zip(&counts) {
             means.extend(s.iter().map(|v| v / *n as f32));
         }
     }
     Ok(VoxelBatch { coords, means })
+}
+
+/// Which points of one cloud, visited in the order given, [`hard_voxelize`] averages into a voxel (`train`
+/// picks the voxel budget).
+pub fn hard_voxel_kept_points(cfg: &HardVoxelConfig, points: &[[f32; POINT_DIMS]], train: bool) -> Result<Vec<bool>> {
+    let order: Vec<usize> = (0..points.len()).collect();
+    let a = assign(cfg, cfg.grid()?, points, &order, cfg.max_voxels[usize::from(!train)]);
+    Ok(a.voxel_of_point.iter().map(Option::is_some).collect())
 }
 
 /// mmdet3d's `SparseEncoder` with `block_type: basicblock` and `order: [conv, norm, act]`.
@@ -166,6 +195,36 @@ impl SparseEncoderConfig {
             ],
             down_paddings: vec![[1; 3], [1; 3], [1, 1, 0]],
         }
+    }
+}
+
+/// A stage's stride-2 downsampling conv.
+fn down_conv(padding: [usize; 3]) -> SparseConvConfig {
+    SparseConvConfig::cube(3).with_stride([2; 3]).with_padding(padding)
+}
+
+/// `conv_out`: kernel 3 and stride 2 along z only.
+fn out_conv() -> SparseConvConfig {
+    SparseConvConfig {
+        kernel: [1, 1, 3],
+        stride: [1, 1, 2],
+        ..SparseConvConfig::cube(1)
+    }
+}
+
+impl SparseEncoderConfig {
+    /// The sparse grid `[X', Y', Z']` after the strided convs and `conv_out`.
+    pub fn output_shape(&self) -> Result<[usize; 3]> {
+        let downs = self.encoder_channels.len().saturating_sub(1);
+        let pads = self.down_paddings.get(..downs).ok_or_else(|| {
+            Error::InvalidArgument(format!("voxelnet: {downs} down paddings needed, {} given", self.down_paddings.len()))
+        })?;
+        let convs = pads.iter().map(|&p| down_conv(p)).chain([out_conv()]);
+        let mut shape = self.sparse_shape;
+        for c in convs {
+            shape = ConvGeometry::strided(c.kernel, c.stride, c.padding, c.dilation)?.output_shape(shape)?;
+        }
+        Ok(shape)
     }
 }
 
@@ -271,7 +330,7 @@ impl SparseEncoder {
                     let pad = *cfg.down_paddings.get(i).ok_or_else(|| {
                         Error::InvalidArgument(format!("voxelnet: no down padding for stage {}", i + 1))
                     })?;
-                    let sc = SparseConvConfig::cube(3).with_stride([2; 3]).with_padding(pad);
+                    let sc = down_conv(pad);
                     stage.push(Block::Down(Box::new(strided(
                         c_in,
                         c_out,
@@ -292,15 +351,10 @@ impl SparseEncoder {
             }
             stages.push(stage);
         }
-        let out_cfg = SparseConvConfig {
-            kernel: [1, 1, 3],
-            stride: [1, 1, 2],
-            ..SparseConvConfig::cube(1)
-        };
         let conv_out = strided(
             c_in,
             cfg.output_channels,
-            out_cfg,
+            out_conv(),
             "spconv_down2",
             vb.pp("conv_out"),
         )?;
@@ -407,6 +461,57 @@ impl VoxelNetConfig {
     }
 }
 
+impl VoxelNetConfig {
+    /// The tiny pipeline's VoxelNet (what `lidar.backbone = "voxelnet"` means in the tiny pre-training,
+    /// fine-tuning and table presets): [`VoxelNetConfig::tiny`]'s channels on the tiny pillars' ±51.2 m at
+    /// 0.4 × 0.4 × 0.4 m (256 × 256 × 20, sparse shape 256 × 256 × 21), 16k voxels: 32 BEV channels on 64 × 64
+    /// cells of 1.6 m, the table's LiDAR grid.
+    pub fn tiny_wide() -> Self {
+        let mut cfg = Self::tiny();
+        cfg.voxelize.range_m[0] = [-51.2, 51.2];
+        cfg.voxelize.range_m[1] = [-51.2, 51.2];
+        cfg.voxelize.max_voxels = [16_000, 16_000];
+        cfg.encoder.sparse_shape = [256, 256, 21];
+        cfg
+    }
+
+    /// Channels of the encoder's output (0 for a geometry that [`VoxelNetEncoder::new`] refuses).
+    pub fn out_channels(&self) -> usize {
+        match &self.bev_backbone {
+            Some(b) => b.neck.total_out_channels(),
+            None => self.encoder.output_shape().map_or(0, |s| self.encoder.output_channels * s[2]),
+        }
+    }
+
+    /// The BEV grid of the encoder's output: the sparse grid's x and y extent from the range's minimum, in the
+    /// cells of the strided convs and the BEV backbone (square voxels only).
+    pub fn out_grid(&self) -> Result<OutGrid> {
+        let v = &self.voxelize;
+        let [sx, sy, _] = self.encoder.sparse_shape;
+        let [nx, ny, _] = self.encoder.output_shape()?;
+        let stride = match &self.bev_backbone {
+            Some(b) => b.output_stride()?,
+            None => 1.0,
+        };
+        let (nx, ny) = ((nx as f32 / stride).round() as usize, (ny as f32 / stride).round() as usize);
+        let cell_m = v.voxel_m[0] * sx as f32 / nx.max(1) as f32;
+        if nx == 0 || ny == 0 || (v.voxel_m[1] * sy as f32 / ny as f32 - cell_m).abs() > 1e-4 * cell_m {
+            return Err(Error::InvalidArgument(format!(
+                "voxelnet: the BEV output ({nx} x {ny} cells of a {sx} x {sy} grid of {:?} m voxels) has no square cells",
+                v.voxel_m
+            )));
+        }
+        let (x0, y0) = (v.range_m[0][0], v.range_m[1][0]);
+        Ok(OutGrid {
+            x_range_m: [x0, x0 + cell_m * nx as f32],
+            y_range_m: [y0, y0 + cell_m * ny as f32],
+            cell_m,
+            nx,
+            ny,
+        })
+    }
+}
+
 /// The VoxelNet encoder's modules.
 #[derive(Debug, Clone)]
 pub struct VoxelNetEncoder {
@@ -423,6 +528,15 @@ impl VoxelNetEncoder {
             return Err(Error::InvalidArgument(format!(
                 "voxelnet: voxel grid {grid:?} exceeds the sparse shape {:?}",
                 cfg.encoder.sparse_shape
+            )));
+        }
+        let [_, _, nz] = cfg.encoder.output_shape()?;
+        if let Some(b) = &cfg.bev_backbone
+            && b.backbone.in_channels != cfg.encoder.output_channels * nz
+        {
+            return Err(Error::InvalidArgument(format!(
+                "voxelnet: bev_backbone.backbone.in_channels {} != the encoder's {} channels x {nz} along z",
+                b.backbone.in_channels, cfg.encoder.output_channels
             )));
         }
         Ok(VoxelNetEncoder {
@@ -506,9 +620,49 @@ mod tests {
         let back: LidarEncoderConfig = serde_json::from_value(serde_json::to_value(&cfg).unwrap()).unwrap();
         assert_eq!(back, cfg);
         let vm = VarMap::new();
-        let err =
-            super::super::LidarEncoder::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu));
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let err = super::super::PillarEncoder::new(&cfg, vb.clone());
         assert!(err.is_err(), "the pillar encoder refuses a voxelnet config");
+        let enc = super::super::LidarEncoder::new(&cfg, vb).unwrap();
+        assert!(matches!(enc.net(), super::super::LidarNet::VoxelNet(_)));
+        let names: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
+        assert!(names.iter().all(|n| n.starts_with("backbone.conv") || n.starts_with("backbone.encoder_layers") || n.starts_with("neck.")), "{names:?}");
+        assert_eq!(cfg.out_channels(), 32);
+        let g = cfg.out_grid().unwrap();
+        assert_eq!((g.nx, g.ny, g.cell_m, g.x_range_m), (16, 16, 1.6, [-12.8, 12.8]));
+        cfg.voxelnet = None;
+        assert!(super::super::LidarEncoder::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).is_err(), "voxelnet without its section");
+    }
+
+    #[test]
+    fn output_grids_follow_the_strided_convs() {
+        let n = VoxelNetConfig::nuscenes();
+        assert_eq!(n.encoder.output_shape().unwrap(), [180, 180, 2]);
+        let g = n.out_grid().unwrap();
+        assert_eq!((g.nx, g.ny, n.out_channels()), (180, 180, 512));
+        assert!((g.cell_m - 0.6).abs() < 1e-6 && (g.x_range_m[1] - 54.0).abs() < 1e-4, "{g:?}");
+        let w = VoxelNetConfig::tiny_wide();
+        let g = w.out_grid().unwrap();
+        assert_eq!((g.nx, g.cell_m, g.x_range_m, w.out_channels()), (64, 1.6, [-51.2, 51.2], 32));
+        let mut raw = VoxelNetConfig::tiny();
+        raw.bev_backbone = None;
+        assert_eq!(raw.out_channels(), 16 * 2, "C·Z' without a BEV backbone");
+        raw.encoder.down_paddings.clear();
+        assert!(raw.encoder.output_shape().is_err() && raw.out_channels() == 0);
+    }
+
+    #[test]
+    fn kept_points_are_the_points_a_voxel_averages() {
+        let cfg = HardVoxelConfig {
+            voxel_m: [1.0; 3],
+            range_m: [[0.0, 4.0], [0.0, 4.0], [0.0, 2.0]],
+            max_points_per_voxel: 2,
+            max_voxels: [1, 3],
+        };
+        let p = |x: f32| [x, 0.5, 0.5, 1.0, 0.0];
+        let pts = [p(0.5), p(0.6), p(0.7), p(2.5), p(9.0)];
+        assert_eq!(hard_voxel_kept_points(&cfg, &pts, false).unwrap(), vec![true, true, false, true, false]);
+        assert_eq!(hard_voxel_kept_points(&cfg, &pts, true).unwrap(), vec![true, true, false, false, false]);
     }
 
     #[test]
