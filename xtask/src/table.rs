@@ -245,7 +245,10 @@ mod tests {
         assert!(config(&["--head", "fcos"]).is_err());
         let vox = config(&["--lidar", "voxelnet"]).unwrap();
         assert_eq!(vox.lidar, calico_models::lidar::LidarBackbone::VoxelNet);
-        assert!(!vox.shares_runs_with(&TableConfig::tiny()), "other pre-training runs");
+        assert!(
+            !vox.shares_runs_with(&TableConfig::tiny()),
+            "other pre-training runs"
+        );
         assert!(config(&["--lidar", "pillars"]).is_err());
         let rows = config(&["--rows", "rand-l,calico"]).unwrap().rows;
         assert_eq!(rows, vec![Row::RandLidar, Row::Calico]);

@@ -74,8 +74,8 @@ pub use config::{
 };
 pub use data::{
     FinetuneData, ImageBatch, InputBatch, LabelSource, TrainBatch, augmented_points, batch_rng, build_batch,
-    class_index, dataset_spec, epoch_order, eval_input, gt_boxes, lidar_order, load_options, map_target, schedule_steps,
-    steps_per_epoch,
+    class_index, dataset_spec, epoch_order, eval_input, gt_boxes, lidar_order, load_options, map_target,
+    schedule_steps, steps_per_epoch,
 };
 pub use error::{Error, Result};
 pub use model::{InitReport, LoadedPart, Network, load_init};

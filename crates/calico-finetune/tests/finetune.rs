@@ -494,7 +494,11 @@ fn a_voxelnet_finetune_step_reaches_every_variable_with_either_head() {
     for head in [DetectionHeadKind::TransFusion, DetectionHeadKind::CenterPoint] {
         let cfg = small_voxelnet(head);
         let net = Network::new(&cfg).unwrap();
-        assert_eq!(net.model.head_grid().nx, 64, "the 64 x 64 VoxelNet cells at the tiny decoder's stride 1");
+        assert_eq!(
+            net.model.head_grid().nx,
+            64,
+            "the 64 x 64 VoxelNet cells at the tiny decoder's stride 1"
+        );
         let data = FinetuneData::open(&cfg).unwrap();
         let batch = build_batch(&data, &cfg, 0).unwrap();
         assert!(matches!(batch.input.lidar_order, PointOrder::Shuffled { .. }));
@@ -546,12 +550,18 @@ fn a_voxelnet_finetune_starts_from_a_voxelnet_pretraining_run() {
     let report = load_init(&net, &cfg, &run).unwrap();
     let ckpt = LoadedCheckpoint::read(&s.stages[0].checkpoint, &Device::Cpu).unwrap();
     let mut loaded = 0;
-    for (name, var) in named_vars(&net.varmap).into_iter().filter(|(n, _)| n.starts_with(LIDAR_PREFIX)) {
+    for (name, var) in named_vars(&net.varmap)
+        .into_iter()
+        .filter(|(n, _)| n.starts_with(LIDAR_PREFIX))
+    {
         let saved = ckpt.tensor(&format!("model.{name}")).unwrap();
         assert_eq!(values(var.as_tensor()), values(saved), "{name}");
         loaded += 1;
     }
-    assert!(loaded > 20 && report.loaded[0].tensors == loaded, "{loaded} {report:?}");
+    assert!(
+        loaded > 20 && report.loaded[0].tensors == loaded,
+        "{loaded} {report:?}"
+    );
     // A PointPillars fine-tune refuses the VoxelNet run.
     let pillars = FinetuneConfig::preset(Preset::Tiny, Task::Detection, Modality::Lidar).unwrap();
     let err = load_init(&Network::new(&pillars).unwrap(), &pillars, &run).unwrap_err();

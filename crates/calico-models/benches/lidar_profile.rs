@@ -245,7 +245,8 @@ fn dump_tiny_inputs(dir: &std::path::Path) -> calico_models::Result<()> {
     let vm = VarMap::new();
     let model = BevFusion::new(&cfg, seeded_var_builder(&vm, 0, DType::F32, &dev))?;
     let (pts, gts) = synthetic_sweep(2);
-    let Some(calico_models::lidar::LidarNet::PointPillars(enc)) = model.lidar_encoder().map(|e| e.net()) else {
+    let Some(calico_models::lidar::LidarNet::PointPillars(enc)) = model.lidar_encoder().map(|e| e.net())
+    else {
         return Err(calico_models::Error::InvalidArgument("no pillar encoder".into()));
     };
     let pillars = enc.pillarize(&[pts.as_slice()], &dev)?;

@@ -323,7 +323,9 @@ impl StageModel {
             .collect();
         Ok((
             teacher,
-            teacher.bev(&clouds, batch.lidar_order, &self.device, false)?.detach(),
+            teacher
+                .bev(&clouds, batch.lidar_order, &self.device, false)?
+                .detach(),
         ))
     }
 

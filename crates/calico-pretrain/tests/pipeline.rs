@@ -384,10 +384,16 @@ fn voxelnet_pretrains_with_prc_and_teaches_rad_through_its_frozen_copy() {
     let s = calico_pretrain::run(&cfg, &dir, &RunOptions::default(), &mut Silent).unwrap();
     assert_eq!(s.stages.len(), 2);
     for stage in &s.stages {
-        assert_eq!((stage.outcome, stage.end_step), (PhaseOutcome::Finished, 2), "{stage:?}");
+        assert_eq!(
+            (stage.outcome, stage.end_step),
+            (PhaseOutcome::Finished, 2),
+            "{stage:?}"
+        );
         let lines = calico_train::MetricsLog::read_all(&stage.dir.join("metrics.jsonl")).unwrap();
         assert!(
-            lines.iter().all(|l| l["grad_norm"].as_f64().unwrap() > 0.0 && l["loss"].as_f64().unwrap().is_finite()),
+            lines
+                .iter()
+                .all(|l| l["grad_norm"].as_f64().unwrap() > 0.0 && l["loss"].as_f64().unwrap().is_finite()),
             "{lines:?}"
         );
     }
@@ -399,12 +405,22 @@ fn voxelnet_pretrains_with_prc_and_teaches_rad_through_its_frozen_copy() {
         .map(|(k, _)| k.as_str())
         .filter(|k| k.starts_with("model.encoders.lidar."))
         .collect();
-    assert!(lidar.contains(&"model.encoders.lidar.backbone.conv_input.0.weight"), "{lidar:?}");
-    assert!(lidar.iter().all(|k| !k.contains("pts_voxel_encoder")), "{lidar:?}");
+    assert!(
+        lidar.contains(&"model.encoders.lidar.backbone.conv_input.0.weight"),
+        "{lidar:?}"
+    );
+    assert!(
+        lidar.iter().all(|k| !k.contains("pts_voxel_encoder")),
+        "{lidar:?}"
+    );
     let exports = calico_train::Exports::read(&dir).unwrap();
     let part = exports.part("encoders.lidar.").unwrap();
     assert_eq!(part.config["backbone"], "voxelnet");
-    assert!(model_weights(&s.stages[1].checkpoint).iter().all(|(k, _)| !k.starts_with("model.encoders.lidar.")));
+    assert!(
+        model_weights(&s.stages[1].checkpoint)
+            .iter()
+            .all(|(k, _)| !k.starts_with("model.encoders.lidar."))
+    );
 }
 
 #[test]
@@ -424,14 +440,25 @@ fn a_voxelnet_stage_stopped_and_resumed_equals_an_uninterrupted_one() {
     assert_ne!(order(1), order(2));
     let (_b, split) = resume_equals_straight(&cfg);
     let weights = model_weights(&split.join("prc/checkpoints/final.safetensors"));
-    assert!(weights.iter().any(|(k, _)| k.ends_with("backbone.conv_out.0.weight")), "a VoxelNet run");
+    assert!(
+        weights
+            .iter()
+            .any(|(k, _)| k.ends_with("backbone.conv_out.0.weight")),
+        "a VoxelNet run"
+    );
 }
 
 #[test]
 fn a_voxelnet_backbone_without_its_section_is_refused_with_the_flag_to_use() {
-    let err = config(Method::Prc).with_overrides(&["lidar.backbone=\"voxelnet\""]).unwrap_err();
+    let err = config(Method::Prc)
+        .with_overrides(&["lidar.backbone=\"voxelnet\""])
+        .unwrap_err();
     assert!(err.to_string().contains("--lidar voxelnet"), "{err}");
     let mut back = voxel_config(Method::Prc);
     back.set_lidar_backbone(Preset::Tiny, LidarBackbone::PointPillars);
-    assert_eq!(back, config(Method::Prc), "switching back restores the pillar config");
+    assert_eq!(
+        back,
+        config(Method::Prc),
+        "switching back restores the pillar config"
+    );
 }

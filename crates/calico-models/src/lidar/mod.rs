@@ -233,7 +233,9 @@ impl LidarEncoderConfig {
     pub fn kept_points(&self, points: &[[f32; POINT_DIMS]], train: bool) -> Result<Vec<bool>> {
         match self.backbone {
             LidarBackbone::PointPillars => kept_points(&self.voxelize, points),
-            LidarBackbone::VoxelNet => hard_voxel_kept_points(&self.voxelnet_config()?.voxelize, points, train),
+            LidarBackbone::VoxelNet => {
+                hard_voxel_kept_points(&self.voxelnet_config()?.voxelize, points, train)
+            }
         }
     }
 

@@ -16,7 +16,9 @@
 //! basic blocks have no key and rebuild the same rulebook per conv; sharing it gives the same numbers), the
 //! strided convs `spconv{i}` and `spconv_down2`.
 
-use calico_sparse::{ConvGeometry, IndexKey, RulebookCache, SparseConv3d, SparseConvConfig, SparseTensor, SubMConv3d};
+use calico_sparse::{
+    ConvGeometry, IndexKey, RulebookCache, SparseConv3d, SparseConvConfig, SparseTensor, SubMConv3d,
+};
 use candle_core::{Device, Tensor};
 use candle_nn::VarBuilder;
 use rand::SeedableRng;
@@ -86,7 +88,13 @@ struct Assignment {
 
 /// mmcv's hard voxelisation of one cloud visited in `order`: a voxel is made by its first point while fewer
 /// than `max_voxels` exist and takes its first `max_points_per_voxel` points; the rest is dropped.
-fn assign(cfg: &HardVoxelConfig, grid: [usize; 3], points: &[[f32; POINT_DIMS]], order: &[usize], max_voxels: usize) -> Assignment {
+fn assign(
+    cfg: &HardVoxelConfig,
+    grid: [usize; 3],
+    points: &[[f32; POINT_DIMS]],
+    order: &[usize],
+    max_voxels: usize,
+) -> Assignment {
     let mut voxel_of = std::collections::HashMap::new();
     let (mut cells, mut counts) = (Vec::new(), Vec::<usize>::new());
     let mut voxel_of_point = vec![None; points.len()];
@@ -116,7 +124,10 @@ fn assign(cfg: &HardVoxelConfig, grid: [usize; 3], points: &[[f32; POINT_DIMS]],
             voxel_of_point[i] = Some(v);
         }
     }
-    Assignment { cells, voxel_of_point }
+    Assignment {
+        cells,
+        voxel_of_point,
+    }
 }
 
 /// Hard-voxelises each sample: points out of range are dropped; a voxel is made by its first point (in point
@@ -137,7 +148,10 @@ pub fn hard_voxelize(
             order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ b as u64));
         }
         let a = assign(cfg, grid, points, &order, max_voxels);
-        let (mut sums, mut counts) = (vec![[0f32; POINT_DIMS]; a.cells.len()], vec![0usize; a.cells.len()]);
+        let (mut sums, mut counts) = (
+            vec![[0f32; POINT_DIMS]; a.cells.len()],
+            vec![0usize; a.cells.len()],
+        );
         for &i in &order {
             if let Some(v) = a.voxel_of_point[i] {
                 counts[v] += 1;
@@ -154,9 +168,19 @@ pub fn hard_voxelize(
 
 /// Which points of one cloud, visited in the order given, [`hard_voxelize`] averages into a voxel (`train`
 /// picks the voxel budget).
-pub fn hard_voxel_kept_points(cfg: &HardVoxelConfig, points: &[[f32; POINT_DIMS]], train: bool) -> Result<Vec<bool>> {
+pub fn hard_voxel_kept_points(
+    cfg: &HardVoxelConfig,
+    points: &[[f32; POINT_DIMS]],
+    train: bool,
+) -> Result<Vec<bool>> {
     let order: Vec<usize> = (0..points.len()).collect();
-    let a = assign(cfg, cfg.grid()?, points, &order, cfg.max_voxels[usize::from(!train)]);
+    let a = assign(
+        cfg,
+        cfg.grid()?,
+        points,
+        &order,
+        cfg.max_voxels[usize::from(!train)],
+    );
     Ok(a.voxel_of_point.iter().map(Option::is_some).collect())
 }
 
@@ -200,7 +224,9 @@ impl SparseEncoderConfig {
 
 /// A stage's stride-2 downsampling conv.
 fn down_conv(padding: [usize; 3]) -> SparseConvConfig {
-    SparseConvConfig::cube(3).with_stride([2; 3]).with_padding(padding)
+    SparseConvConfig::cube(3)
+        .with_stride([2; 3])
+        .with_padding(padding)
 }
 
 /// `conv_out`: kernel 3 and stride 2 along z only.
@@ -217,7 +243,10 @@ impl SparseEncoderConfig {
     pub fn output_shape(&self) -> Result<[usize; 3]> {
         let downs = self.encoder_channels.len().saturating_sub(1);
         let pads = self.down_paddings.get(..downs).ok_or_else(|| {
-            Error::InvalidArgument(format!("voxelnet: {downs} down paddings needed, {} given", self.down_paddings.len()))
+            Error::InvalidArgument(format!(
+                "voxelnet: {downs} down paddings needed, {} given",
+                self.down_paddings.len()
+            ))
         })?;
         let convs = pads.iter().map(|&p| down_conv(p)).chain([out_conv()]);
         let mut shape = self.sparse_shape;
@@ -479,7 +508,10 @@ impl VoxelNetConfig {
     pub fn out_channels(&self) -> usize {
         match &self.bev_backbone {
             Some(b) => b.neck.total_out_channels(),
-            None => self.encoder.output_shape().map_or(0, |s| self.encoder.output_channels * s[2]),
+            None => self
+                .encoder
+                .output_shape()
+                .map_or(0, |s| self.encoder.output_channels * s[2]),
         }
     }
 
@@ -493,7 +525,10 @@ impl VoxelNetConfig {
             Some(b) => b.output_stride()?,
             None => 1.0,
         };
-        let (nx, ny) = ((nx as f32 / stride).round() as usize, (ny as f32 / stride).round() as usize);
+        let (nx, ny) = (
+            (nx as f32 / stride).round() as usize,
+            (ny as f32 / stride).round() as usize,
+        );
         let cell_m = v.voxel_m[0] * sx as f32 / nx.max(1) as f32;
         if nx == 0 || ny == 0 || (v.voxel_m[1] * sy as f32 / ny as f32 - cell_m).abs() > 1e-4 * cell_m {
             return Err(Error::InvalidArgument(format!(
@@ -626,12 +661,21 @@ mod tests {
         let enc = super::super::LidarEncoder::new(&cfg, vb).unwrap();
         assert!(matches!(enc.net(), super::super::LidarNet::VoxelNet(_)));
         let names: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
-        assert!(names.iter().all(|n| n.starts_with("backbone.conv") || n.starts_with("backbone.encoder_layers") || n.starts_with("neck.")), "{names:?}");
+        assert!(
+            names.iter().all(|n| n.starts_with("backbone.conv")
+                || n.starts_with("backbone.encoder_layers")
+                || n.starts_with("neck.")),
+            "{names:?}"
+        );
         assert_eq!(cfg.out_channels(), 32);
         let g = cfg.out_grid().unwrap();
         assert_eq!((g.nx, g.ny, g.cell_m, g.x_range_m), (16, 16, 1.6, [-12.8, 12.8]));
         cfg.voxelnet = None;
-        assert!(super::super::LidarEncoder::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).is_err(), "voxelnet without its section");
+        assert!(
+            super::super::LidarEncoder::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu))
+                .is_err(),
+            "voxelnet without its section"
+        );
     }
 
     #[test]
@@ -640,10 +684,16 @@ mod tests {
         assert_eq!(n.encoder.output_shape().unwrap(), [180, 180, 2]);
         let g = n.out_grid().unwrap();
         assert_eq!((g.nx, g.ny, n.out_channels()), (180, 180, 512));
-        assert!((g.cell_m - 0.6).abs() < 1e-6 && (g.x_range_m[1] - 54.0).abs() < 1e-4, "{g:?}");
+        assert!(
+            (g.cell_m - 0.6).abs() < 1e-6 && (g.x_range_m[1] - 54.0).abs() < 1e-4,
+            "{g:?}"
+        );
         let w = VoxelNetConfig::tiny_wide();
         let g = w.out_grid().unwrap();
-        assert_eq!((g.nx, g.cell_m, g.x_range_m, w.out_channels()), (64, 1.6, [-51.2, 51.2], 32));
+        assert_eq!(
+            (g.nx, g.cell_m, g.x_range_m, w.out_channels()),
+            (64, 1.6, [-51.2, 51.2], 32)
+        );
         let mut raw = VoxelNetConfig::tiny();
         raw.bev_backbone = None;
         assert_eq!(raw.out_channels(), 16 * 2, "C·Z' without a BEV backbone");
@@ -661,8 +711,14 @@ mod tests {
         };
         let p = |x: f32| [x, 0.5, 0.5, 1.0, 0.0];
         let pts = [p(0.5), p(0.6), p(0.7), p(2.5), p(9.0)];
-        assert_eq!(hard_voxel_kept_points(&cfg, &pts, false).unwrap(), vec![true, true, false, true, false]);
-        assert_eq!(hard_voxel_kept_points(&cfg, &pts, true).unwrap(), vec![true, true, false, false, false]);
+        assert_eq!(
+            hard_voxel_kept_points(&cfg, &pts, false).unwrap(),
+            vec![true, true, false, true, false]
+        );
+        assert_eq!(
+            hard_voxel_kept_points(&cfg, &pts, true).unwrap(),
+            vec![true, true, false, false, false]
+        );
     }
 
     #[test]
