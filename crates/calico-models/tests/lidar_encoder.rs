@@ -1,10 +1,12 @@
-//! LiDAR encoder: pillar scatter lands in `BevGrid::cell_of`, shapes, gradients, determinism.
+//! LiDAR encoder: pillar scatter lands in `BevGrid::cell_of`, shapes, gradients, determinism; the VoxelNet
+//! encoder behind the same `LidarEncoder` takes the batch's point order.
 
 mod lidar_common;
 
 use calico_models::lidar::{
-    BevBackboneConfig, LidarEncoder, LidarEncoderConfig, PillarBatch, PillarConfig, PillarFeatureNet,
-    PillarFeatureNetConfig, SecondConfig, SecondFpnConfig, pillarize, scatter_to_bev,
+    BevBackboneConfig, LidarBackbone, LidarEncoder, LidarEncoderConfig, LidarPoints, PillarBatch,
+    PillarConfig, PillarFeatureNet, PillarFeatureNetConfig, PointOrder, SecondConfig, SecondFpnConfig,
+    VoxelNetConfig, pillarize, scatter_to_bev,
 };
 use calico_models::model::seeded_var_builder;
 use candle_core::{DType, IndexOp, Tensor};
@@ -167,4 +169,36 @@ fn presets_have_documented_grids() {
     assert_eq!(serde_json::from_str::<LidarEncoderConfig>(&json).unwrap(), t);
     let bad = json.replacen("\"pillar_m\"", "\"pillar_size\"", 1);
     assert!(serde_json::from_str::<LidarEncoderConfig>(&bad).is_err());
+}
+
+#[test]
+fn the_voxelnet_encoder_visits_the_points_in_the_order_of_the_batch() {
+    let mut cfg = LidarEncoderConfig::tiny();
+    let mut voxelnet = VoxelNetConfig::tiny();
+    voxelnet.voxelize.max_voxels = [300, 300];
+    cfg.set_backbone(LidarBackbone::VoxelNet, voxelnet);
+    let vm = VarMap::new();
+    let enc = LidarEncoder::new(&cfg, seeded_var_builder(&vm, 3, DType::F32, &cpu())).unwrap();
+    let (pts, _) = synthetic_frame(3, 12.0);
+    let clouds = [pts.as_slice()];
+    let encode = |order| {
+        let bev = enc
+            .encode(
+                LidarPoints {
+                    clouds: &clouds,
+                    order,
+                },
+                &cpu(),
+                true,
+            )
+            .unwrap();
+        bev.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    };
+    let given = encode(PointOrder::AsGiven);
+    assert_eq!(given.len(), 32 * 16 * 16, "32 channels on 16 x 16");
+    assert_eq!(given, encode(PointOrder::AsGiven));
+    let shuffled = encode(PointOrder::Shuffled { seed: 1 });
+    assert_eq!(shuffled, encode(PointOrder::Shuffled { seed: 1 }), "seeded");
+    assert_ne!(given, shuffled, "300 of the voxels: the order picks which");
+    assert_ne!(shuffled, encode(PointOrder::Shuffled { seed: 2 }));
 }

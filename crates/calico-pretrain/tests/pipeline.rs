@@ -7,7 +7,8 @@ use std::sync::OnceLock;
 
 use calico_models::lidar::LidarBackbone;
 use calico_pretrain::{
-    Error, Method, PhaseOutcome, Preset, PretrainConfig, PretrainData, RunOptions, Silent, Stage, build_batch,
+    Error, Method, PhaseOutcome, Preset, PretrainConfig, PretrainData, RunOptions, RunSummary, Silent, Stage,
+    build_batch,
 };
 use calico_train::LoadedCheckpoint;
 use candle_core::Device;
@@ -86,11 +87,14 @@ fn run_dir(name: &str) -> (tempfile::TempDir, PathBuf) {
     (t, p)
 }
 
-#[test]
-fn calico_runs_prc_then_rad_and_writes_the_run_folder() {
-    let cfg = config(Method::Calico);
-    let (_t, dir) = run_dir("calico");
-    let s = calico_pretrain::run(&cfg, &dir, &RunOptions::default(), &mut Silent).unwrap();
+/// Runs the two stages of CALICO with `cfg` into a fresh folder `name` and checks that each took its two steps
+/// with finite losses and a gradient, and plotted its loss.
+fn calico_takes_two_steps_per_stage(
+    cfg: &PretrainConfig,
+    name: &str,
+) -> (tempfile::TempDir, PathBuf, RunSummary) {
+    let (t, dir) = run_dir(name);
+    let s = calico_pretrain::run(cfg, &dir, &RunOptions::default(), &mut Silent).unwrap();
     assert_eq!(s.stages.len(), 2);
     for stage in &s.stages {
         assert_eq!(
@@ -107,6 +111,13 @@ fn calico_runs_prc_then_rad_and_writes_the_run_folder() {
         );
         assert!(stage.dir.join("loss.png").exists());
     }
+    (t, dir, s)
+}
+
+#[test]
+fn calico_runs_prc_then_rad_and_writes_the_run_folder() {
+    let cfg = config(Method::Calico);
+    let (_t, dir, s) = calico_takes_two_steps_per_stage(&cfg, "calico");
     assert!(dir.join("losses.png").exists() && dir.join("summary.json").exists());
     assert_eq!(PretrainConfig::load(&dir.join("config.toml")).unwrap(), cfg);
     // The RAD checkpoint holds the camera student only; the teacher is not trained or saved.
@@ -380,23 +391,7 @@ fn voxel_config(method: Method) -> PretrainConfig {
 fn voxelnet_pretrains_with_prc_and_teaches_rad_through_its_frozen_copy() {
     let cfg = voxel_config(Method::Calico);
     assert_eq!(cfg.lidar.out_grid().unwrap().nx, 64);
-    let (_t, dir) = run_dir("calico-voxelnet");
-    let s = calico_pretrain::run(&cfg, &dir, &RunOptions::default(), &mut Silent).unwrap();
-    assert_eq!(s.stages.len(), 2);
-    for stage in &s.stages {
-        assert_eq!(
-            (stage.outcome, stage.end_step),
-            (PhaseOutcome::Finished, 2),
-            "{stage:?}"
-        );
-        let lines = calico_train::MetricsLog::read_all(&stage.dir.join("metrics.jsonl")).unwrap();
-        assert!(
-            lines
-                .iter()
-                .all(|l| l["grad_norm"].as_f64().unwrap() > 0.0 && l["loss"].as_f64().unwrap().is_finite()),
-            "{lines:?}"
-        );
-    }
+    let (_t, dir, s) = calico_takes_two_steps_per_stage(&cfg, "calico-voxelnet");
     // PRC trained the sparse encoder under BEVFusion's keys; RAD's teacher is rebuilt from it (a pillar teacher
     // would not find these tensors), and encoders.json exports it with its VoxelNet config.
     let prc = model_weights(&s.stages[0].checkpoint);
