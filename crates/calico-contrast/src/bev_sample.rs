@@ -3,8 +3,11 @@
 //! Convention (spec §4.1, cell centres): a point at `(x, y)` metres has continuous grid coordinates
 //! `u = (x − x_min)/Δ − 0.5`, `v = (y − y_min)/Δ − 0.5`, so the centre of cell `(ix, iy)` is `(u, v) = (ix, iy)`.
 //! The feature is the bilinear blend of the four surrounding cells; corners outside the map contribute zero
-//! (as `grid_sample` with zero padding). The sampler is a custom op: the forward gathers, the backward
-//! scatters `w · ∂L/∂out` into a gradient map, parallel over channel planes (no write conflicts).
+//! (as `grid_sample` with zero padding). Where [`calico_ops::use_fused`] holds (the CPU in the default `fused`
+//! mode, f32 or f64) the sampler is a custom op: the forward gathers, the backward scatters `w · ∂L/∂out` into
+//! a gradient map, parallel over channel planes (no write conflicts). Everywhere else its generic twin runs:
+//! the map made channel-last once, then four `index_select`s of the corner rows (indices and weights computed
+//! on the host from the points) blended by the weights; `index_select`'s backward is an `index_add`.
 
 use candle_core::{CpuStorage, CustomOp1, DType, Device, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
@@ -167,8 +170,9 @@ impl CustomOp1 for BilinearOp {
     }
 }
 
-/// Bilinearly samples `map` (`[B, C, X, Y]`, CPU, f32/f64) at points `(batch_index[n], xy_m[n])`; returns
-/// `[N, C]`, differentiable with respect to the map.
+/// Bilinearly samples `map` (`[B, C, X, Y]`, f32/f64, any device) at points `(batch_index[n], xy_m[n])`;
+/// returns `[N, C]`, differentiable with respect to the map (the fused op or its generic twin, see the module
+/// docs).
 pub fn sample_bev(map: &Tensor, frame: &BevFrame, batch_index: &[u32], xy_m: &[[f32; 2]]) -> Result<Tensor> {
     let (b, c, nx, ny) = map.dims4()?;
     if batch_index.len() != xy_m.len() {
@@ -183,16 +187,14 @@ pub fn sample_bev(map: &Tensor, frame: &BevFrame, batch_index: &[u32], xy_m: &[[
             "batch index {bad} out of range for {b} maps"
         )));
     }
-    if !map.device().is_cpu() {
-        return Err(Error::Candle(candle_core::Error::Msg(
-            "bilinear-bev-sample runs on the cpu only".into(),
-        )));
-    }
     let corners: Vec<Corners> = batch_index
         .iter()
         .zip(xy_m)
         .map(|(&bi, &[x, y])| corners(frame, bi as usize, x, y, nx, ny))
         .collect();
+    if !(calico_ops::use_fused(map) && matches!(map.dtype(), DType::F32 | DType::F64)) {
+        return sample_bev_generic(map, &corners);
+    }
     let mut by_batch = vec![Vec::new(); b];
     for (n, &bi) in batch_index.iter().enumerate() {
         by_batch[bi as usize].push(n);
@@ -203,6 +205,34 @@ pub fn sample_bev(map: &Tensor, frame: &BevFrame, batch_index: &[u32], xy_m: &[[
         dims: [b, c, nx, ny],
     };
     Ok(map.contiguous()?.apply_op1(op)?)
+}
+
+/// The generic twin of the sampling op: the channel-last map `[B·X·Y, C]`, four `index_select`s of corner rows
+/// and their weighted sum.
+fn sample_bev_generic(map: &Tensor, corners: &[Corners]) -> Result<Tensor> {
+    let (b, c, nx, ny) = map.dims4()?;
+    let n = corners.len();
+    let dev = map.device();
+    let flat = map.permute((0, 2, 3, 1))?.reshape((b * nx * ny, c))?;
+    let mut out: Option<Tensor> = None;
+    for j in 0..4 {
+        let idx: Vec<u32> = corners
+            .iter()
+            .map(|k| (k.batch * nx * ny + k.idx[j]) as u32)
+            .collect();
+        let w: Vec<f64> = corners.iter().map(|k| k.w[j]).collect();
+        let rows = flat.index_select(&Tensor::from_vec(idx, n, dev)?, 0)?;
+        let w = Tensor::from_vec(w, (n, 1), dev)?.to_dtype(map.dtype())?;
+        let term = rows.broadcast_mul(&w)?;
+        out = Some(match out {
+            None => term,
+            Some(acc) => (acc + term)?,
+        });
+    }
+    Ok(match out {
+        Some(t) => t,
+        None => Tensor::zeros((n, c), map.dtype(), dev)?,
+    })
 }
 
 /// [`sample_bev`] on the map of a [`calico_geometry::BevGrid`]; fails if the map's `[X, Y]` is not the grid's.

@@ -1,8 +1,10 @@
 //! BEVDistill's dense feature distillation (spec §9.3): an MSE between student and teacher BEV maps,
 //! weighted per cell by a foreground map of CenterPoint Gaussians drawn at ground-truth box centres.
 //!
-//! `L = Σ_{b,x,y} w_bxy Σ_c (s_bcxy − t_bcxy)² / Σ_{b,x,y} w_bxy` (0 when no cell has weight). The loss is a
-//! fused custom op (one parallel pass per direction); the teacher is detached.
+//! `L = Σ_{b,x,y} w_bxy Σ_c (s_bcxy − t_bcxy)² / Σ_{b,x,y} w_bxy` (0 when no cell has weight). Where
+//! [`calico_ops::use_fused`] holds the loss is a fused custom op (one parallel pass per direction); everywhere
+//! else its generic twin [`bevdistill_dense_composed`] (broadcast arithmetic and a sum). The teacher is
+//! detached.
 
 use candle_core::{CpuStorage, CustomOp2, DType, Device, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
@@ -217,7 +219,7 @@ impl CustomOp2 for DenseOp {
     }
 }
 
-/// BEVDistill dense loss between `student` and `teacher` maps (`[B, C, X, Y]`, CPU) with per-cell
+/// BEVDistill dense loss between `student` and `teacher` maps (`[B, C, X, Y]`, any device) with per-cell
 /// foreground `weights` (`B · X · Y`, from [`foreground_weights`] per scene); the teacher is detached.
 pub fn bevdistill_dense(student: &Tensor, teacher: &Tensor, weights: &[f32]) -> Result<Tensor> {
     let (b, c, nx, ny) = student.dims4()?;
@@ -235,10 +237,8 @@ pub fn bevdistill_dense(student: &Tensor, teacher: &Tensor, weights: &[f32]) -> 
             got: weights.len().to_string(),
         });
     }
-    if !student.device().is_cpu() {
-        return Err(Error::Candle(candle_core::Error::Msg(
-            "bevdistill-dense runs on the cpu only".into(),
-        )));
+    if !(calico_ops::use_fused(student) && matches!(student.dtype(), DType::F32 | DType::F64)) {
+        return bevdistill_dense_composed(student, teacher, weights);
     }
     let op = DenseOp {
         weights: weights.iter().map(|&w| w as f64).collect(),
@@ -250,9 +250,16 @@ pub fn bevdistill_dense(student: &Tensor, teacher: &Tensor, weights: &[f32]) -> 
         .apply_op2(&teacher.detach().contiguous()?, op)?)
 }
 
-/// The same loss from composed candle ops (reference for tests).
+/// The generic twin: the same loss from composed candle ops (any device; the teacher is detached).
 pub fn bevdistill_dense_composed(student: &Tensor, teacher: &Tensor, weights: &[f32]) -> Result<Tensor> {
     let (b, _, nx, ny) = student.dims4()?;
+    if weights.len() != b * nx * ny {
+        return Err(Error::ShapeMismatch {
+            what: "bevdistill weights",
+            expected: (b * nx * ny).to_string(),
+            got: weights.len().to_string(),
+        });
+    }
     let w =
         Tensor::from_vec(weights.to_vec(), (b, 1, nx, ny), student.device())?.to_dtype(student.dtype())?;
     let total: f64 = weights.iter().map(|&v| v as f64).sum();

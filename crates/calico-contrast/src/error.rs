@@ -16,6 +16,16 @@ pub enum Error {
         /// The shape or length found.
         got: String,
     },
+    /// Two tensors that must share a dtype do not.
+    #[error("dtype mismatch in {what}: expected {expected:?}, got {got:?}")]
+    DTypeMismatch {
+        /// Which input.
+        what: &'static str,
+        /// The dtype of the reference input.
+        expected: candle_core::DType,
+        /// The dtype found.
+        got: candle_core::DType,
+    },
     /// A candle operation failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),

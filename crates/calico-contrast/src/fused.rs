@@ -5,8 +5,9 @@
 //! logits (always for L2-normalised features and τ ≥ 0.025), otherwise the exact two-pass kernels of
 //! [`crate::kernel`]. The log-sum-exps and `s` are cached in the op. Backward: one parallel pass overwrites
 //! the cached `s` with `∂loss/∂s` (no second P x P allocation) and two candle GEMMs give
-//! `∂loss/∂a = g · b` and `∂loss/∂b = gᵀ · a` (only for tracked inputs). Only CPU tensors of dtype f32 or
-//! f64 are supported; other devices get a candle error naming the op.
+//! `∂loss/∂a = g · b` and `∂loss/∂b = gᵀ · a` (only for tracked inputs). [`masked_nce`] runs it where
+//! [`calico_ops::use_fused`] holds (CPU tensors of dtype f32 or f64, the default `fused` mode) and its generic
+//! twin [`crate::composed_nce`] everywhere else.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -334,16 +335,16 @@ impl CustomOp2 for FusedNceOp {
     }
 }
 
-/// The masked InfoNCE of `spec` between features `a` and `b` (`[P, D]` each, CPU, f32 or f64), fused.
+/// The masked InfoNCE of `spec` between features `a` and `b` (`[P, D]` each, f32 or f64, any device).
 ///
-/// Returns a scalar tensor; gradients flow to whichever of `a`, `b` is tracked.
-pub fn fused_nce(a: &Tensor, b: &Tensor, spec: NceSpec) -> Result<Tensor> {
+/// Where [`calico_ops::use_fused`] holds, the fused op of this module; everywhere else (a GPU,
+/// `CALICO_OPS=generic`) its generic twin [`crate::composed_nce`]. Returns a scalar tensor; gradients flow
+/// to whichever of `a`, `b` is tracked.
+pub fn masked_nce(a: &Tensor, b: &Tensor, spec: NceSpec) -> Result<Tensor> {
     spec.validate()?;
     check_features(a, b, spec.regions.len())?;
-    if !a.device().is_cpu() {
-        return Err(Error::Candle(candle_core::Error::Msg(
-            "fused-masked-nce runs on the cpu only; move the features to Device::Cpu".into(),
-        )));
+    if !(calico_ops::use_fused(a) && matches!(a.dtype(), DType::F32 | DType::F64)) {
+        return crate::composed::composed_nce(a, b, &spec);
     }
     let op = FusedNceOp {
         spec: Arc::new(spec),
@@ -366,11 +367,11 @@ pub(crate) fn check_features(a: &Tensor, b: &Tensor, p: usize) -> Result<()> {
         });
     }
     if a.dtype() != b.dtype() {
-        return Err(Error::InvalidArgument(format!(
-            "feature dtypes differ: {:?} vs {:?}",
-            a.dtype(),
-            b.dtype()
-        )));
+        return Err(Error::DTypeMismatch {
+            what: "point features of view b",
+            expected: a.dtype(),
+            got: b.dtype(),
+        });
     }
     Ok(())
 }

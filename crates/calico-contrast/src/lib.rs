@@ -1,5 +1,6 @@
 //! Contrastive and distillation losses of CALICO (PRC = PLRC + RAPC, RAD) and its baselines, with fused,
-//! multi-threaded CPU kernels that carry their own backward.
+//! multi-threaded CPU kernels that carry their own backward, and a generic twin of each that runs on any
+//! device.
 //!
 //! # Overview
 //!
@@ -12,7 +13,8 @@
 //!   [`bevdistill_dense`] takes two BEV maps and [`foreground_weights`] from boxes. Everything is
 //!   configured by the strict, typed [`LossConfig`].
 //! * Each point loss is an [`NceSpec`] (pair rule, temperature, per-point anchor weights per term), run by
-//!   [`fused_nce`] or, as a slow reference, by [`composed_nce`].
+//!   [`masked_nce`]: the fused CPU op where [`calico_ops::use_fused`] holds, else its generic twin
+//!   [`composed_nce`]. [`sample_bev`] and [`bevdistill_dense`] dispatch the same way.
 //!
 //! Key design decision: all point losses share one fused op on the feature matrices instead of being
 //! composed from candle tensor ops. candle's elementwise and reduction kernels are single-threaded, and a
@@ -24,6 +26,12 @@
 //! positive weights, one exp per element) followed by two GEMMs. Masks are never stored: the pair rules
 //! (same region, region-aware, instance) are evaluated from the region ids on the fly. The only `unsafe`
 //! is the `gemm` call (lengths checked first) and the call of AVX2 copies after runtime detection.
+//!
+//! A GPU runs exactly what `CALICO_OPS=generic` runs on the CPU (calico-ops): every fused op here has a generic
+//! twin composed from candle ops with a kernel and a backward on every device (`matmul`, `log_sum_exp`,
+//! `index_select`, broadcast arithmetic), whose masks and indices are computed on the device or from
+//! host-side inputs (region ids, point coordinates), never read back from a device tensor. The tests compare
+//! every loss and gradient both ways.
 //!
 //! # Example
 //!
@@ -42,7 +50,7 @@
 //! # Invariants
 //!
 //! Losses are per scene; the same point index means the same physical point in both views; fused and
-//! composed paths agree to rounding (tested in f64).
+//! generic (composed) paths agree to rounding (tested in f64, and in f32 through [`calico_ops::OpsMode`]).
 #![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
 
 mod bev_sample;
@@ -64,7 +72,7 @@ pub use bevdistill::{
 pub use composed::composed_nce;
 pub use config::{BevDistillConfig, LossConfig, PlrcGridConfig, SimIpuConfig};
 pub use error::{Error, Result};
-pub use fused::{NceSpec, NceTerm, fused_nce};
+pub use fused::{NceSpec, NceTerm, masked_nce};
 pub use head::{ProjectionHead, ProjectionHeadConfig, l2_normalize};
 pub use kernel::PairRule;
 pub use losses::{plrc, plrc_grid, point_contrast, prc, rad, rapc, simipu};

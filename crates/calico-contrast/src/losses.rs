@@ -1,5 +1,5 @@
 //! The point-contrastive losses of CALICO (PLRC, RAPC, PRC, RAD) and of the point-level baselines
-//! (PointContrast, PLRC-grid, SimIPU), each as an [`NceSpec`] run by the fused op.
+//! (PointContrast, PLRC-grid, SimIPU), each as an [`NceSpec`] run by [`masked_nce`] (the fused op on the CPU, its generic twin elsewhere).
 //!
 //! Inputs are the projected, L2-normalised features of the *same* sampled points in two views, `[P, D]`
 //! each, and the region id of every point (`−1` = semantic-less). All losses are per scene (negatives come
@@ -11,7 +11,7 @@ use candle_core::Tensor;
 
 use crate::config::LossConfig;
 use crate::error::{Error, Result};
-use crate::fused::{NceSpec, NceTerm, fused_nce};
+use crate::fused::{NceSpec, NceTerm, masked_nce};
 use crate::kernel::PairRule;
 
 /// Anchor weights of a symmetric PLRC term: `weight / (2 N)` on the `N` semantic-rich points, 0 elsewhere.
@@ -145,32 +145,32 @@ pub fn symmetric_instance_spec(p: usize, tau: f64, weight: f64) -> NceSpec {
 
 /// PLRC between the projected point features of view 1 (`z1`) and view 2 (`z2`).
 pub fn plrc(z1: &Tensor, z2: &Tensor, regions: &[i32], cfg: &LossConfig) -> Result<Tensor> {
-    fused_nce(z1, z2, plrc_spec(regions, cfg))
+    masked_nce(z1, z2, plrc_spec(regions, cfg))
 }
 
 /// RAPC between `z1` and `z2`.
 pub fn rapc(z1: &Tensor, z2: &Tensor, regions: &[i32], cfg: &LossConfig) -> Result<Tensor> {
-    fused_nce(z1, z2, rapc_spec(regions, cfg))
+    masked_nce(z1, z2, rapc_spec(regions, cfg))
 }
 
 /// PRC = α·PLRC + (1 − α)·RAPC between `z1` and `z2`.
 pub fn prc(z1: &Tensor, z2: &Tensor, regions: &[i32], cfg: &LossConfig) -> Result<Tensor> {
-    fused_nce(z1, z2, prc_spec(regions, cfg))
+    masked_nce(z1, z2, prc_spec(regions, cfg))
 }
 
 /// RAD between the student (camera) features and the teacher (LiDAR) features; the teacher is detached.
 pub fn rad(student: &Tensor, teacher: &Tensor, regions: &[i32], cfg: &LossConfig) -> Result<Tensor> {
-    fused_nce(student, &teacher.detach(), rad_spec(regions, cfg))
+    masked_nce(student, &teacher.detach(), rad_spec(regions, cfg))
 }
 
 /// PointContrast PointInfoNCE from `z1` (anchors) to `z2`.
 pub fn point_contrast(z1: &Tensor, z2: &Tensor, cfg: &LossConfig) -> Result<Tensor> {
-    fused_nce(z1, z2, point_contrast_spec(z1.dims2()?.0, cfg))
+    masked_nce(z1, z2, point_contrast_spec(z1.dims2()?.0, cfg))
 }
 
 /// PLRC-grid baseline between `z1` and `z2` with grid-cell regions.
 pub fn plrc_grid(z1: &Tensor, z2: &Tensor, grid_regions: &[i32], cfg: &LossConfig) -> Result<Tensor> {
-    fused_nce(z1, z2, plrc_grid_spec(grid_regions, cfg))
+    masked_nce(z1, z2, plrc_grid_spec(grid_regions, cfg))
 }
 
 /// SimIPU-style loss: `w_intra · NCE(z1, z2) + w_inter · NCE(z1, z_cam)`, both symmetric, in-batch negatives.
@@ -179,8 +179,8 @@ pub fn plrc_grid(z1: &Tensor, z2: &Tensor, grid_regions: &[i32], cfg: &LossConfi
 pub fn simipu(z1: &Tensor, z2: &Tensor, z_cam: &Tensor, cfg: &LossConfig) -> Result<Tensor> {
     let p = z1.dims2()?.0;
     let s = &cfg.simipu;
-    let intra = fused_nce(z1, z2, symmetric_instance_spec(p, s.tau, s.intra_weight))?;
-    let inter = fused_nce(z1, z_cam, symmetric_instance_spec(p, s.tau, s.inter_weight))?;
+    let intra = masked_nce(z1, z2, symmetric_instance_spec(p, s.tau, s.intra_weight))?;
+    let inter = masked_nce(z1, z_cam, symmetric_instance_spec(p, s.tau, s.inter_weight))?;
     Ok((intra + inter)?)
 }
 

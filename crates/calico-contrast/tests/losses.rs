@@ -7,9 +7,7 @@ use calico_contrast::losses::{
     plrc_grid_spec, plrc_spec, point_contrast_spec, prc_spec, rad_spec, rad_weights, rapc_spec,
     symmetric_instance_spec,
 };
-use calico_contrast::{
-    LossConfig, NceSpec, composed_nce, fused_nce, plrc, point_contrast, prc, rad, rapc, simipu,
-};
+use calico_contrast::{LossConfig, NceSpec, composed_nce, plrc, point_contrast, prc, rad, rapc, simipu};
 use candle_core::{DType, Device, Tensor};
 use common::*;
 
@@ -167,7 +165,9 @@ fn fused_equals_composed_values_and_gradients_f64() {
     let (p, d) = (37, 5);
     let (a, b) = (features(p, d, 11), features(p, d, 12));
     for (name, spec) in all_specs(p) {
-        let (vf, gaf, gbf) = value_and_grads(&a, &b, p, d, DType::F64, |x, y| fused_nce(x, y, spec.clone()));
+        let (vf, gaf, gbf) = value_and_grads(&a, &b, p, d, DType::F64, |x, y| {
+            fused_nce_only(x, y, spec.clone())
+        });
         let (vc, gac, gbc) = value_and_grads(&a, &b, p, d, DType::F64, |x, y| composed_nce(x, y, &spec));
         assert!(
             (vf - vc).abs() < 1e-12 * vc.abs().max(1.0),
@@ -186,7 +186,9 @@ fn fused_equals_composed_on_the_exact_fallback_path() {
     let scale = |v: Vec<f64>| v.into_iter().map(|x| 8.0 * x).collect::<Vec<_>>();
     let (a, b) = (scale(features(p, d, 13)), scale(features(p, d, 14)));
     for (name, spec) in all_specs(p) {
-        let (vf, gaf, gbf) = value_and_grads(&a, &b, p, d, DType::F64, |x, y| fused_nce(x, y, spec.clone()));
+        let (vf, gaf, gbf) = value_and_grads(&a, &b, p, d, DType::F64, |x, y| {
+            fused_nce_only(x, y, spec.clone())
+        });
         let (vc, gac, gbc) = value_and_grads(&a, &b, p, d, DType::F64, |x, y| composed_nce(x, y, &spec));
         assert!(
             (vf - vc).abs() < 1e-10 * vc.abs().max(1.0),
@@ -208,10 +210,12 @@ fn fused_f32_is_close_to_f64() {
             b.iter().map(|x| x * norm).collect(),
         );
         for (name, spec) in all_specs(p) {
-            let (v32, ga32, _) =
-                value_and_grads(&a, &b, p, d, DType::F32, |x, y| fused_nce(x, y, spec.clone()));
-            let (v64, ga64, _) =
-                value_and_grads(&a, &b, p, d, DType::F64, |x, y| fused_nce(x, y, spec.clone()));
+            let (v32, ga32, _) = value_and_grads(&a, &b, p, d, DType::F32, |x, y| {
+                fused_nce_only(x, y, spec.clone())
+            });
+            let (v64, ga64, _) = value_and_grads(&a, &b, p, d, DType::F64, |x, y| {
+                fused_nce_only(x, y, spec.clone())
+            });
             assert!(
                 (v32 - v64).abs() < 2e-6 * v64.abs(),
                 "{name} norm {norm}: {v32} vs {v64}"
@@ -231,7 +235,7 @@ fn gradients_match_finite_differences() {
     let (a, b) = (features(p, d, 21), features(p, d, 22));
     let h = 1e-6;
     for (name, spec) in all_specs(p) {
-        let f = |x: &Tensor, y: &Tensor| fused_nce(x, y, spec.clone());
+        let f = |x: &Tensor, y: &Tensor| fused_nce_only(x, y, spec.clone());
         let (_, ga, gb) = value_and_grads(&a, &b, p, d, DType::F64, f);
         for idx in [0, 7, 19, 33, p * d - 1] {
             for (which, g) in [(0, &ga), (1, &gb)] {
@@ -280,11 +284,17 @@ fn invariant_to_permuting_points_and_symmetric_to_swapping_views() {
                 })
                 .collect(),
         };
-        let (v, ..) = value_and_grads(&a, &b, p, d, DType::F64, |x, y| fused_nce(x, y, spec.clone()));
-        let (vp, ..) = value_and_grads(&ap, &bp, p, d, DType::F64, |x, y| fused_nce(x, y, spec_p.clone()));
+        let (v, ..) = value_and_grads(&a, &b, p, d, DType::F64, |x, y| {
+            fused_nce_only(x, y, spec.clone())
+        });
+        let (vp, ..) = value_and_grads(&ap, &bp, p, d, DType::F64, |x, y| {
+            fused_nce_only(x, y, spec_p.clone())
+        });
         assert!((v - vp).abs() < 1e-12, "{name} permutation");
         if spec.terms.iter().all(|t| t.symmetric) {
-            let (vs, ..) = value_and_grads(&b, &a, p, d, DType::F64, |x, y| fused_nce(x, y, spec.clone()));
+            let (vs, ..) = value_and_grads(&b, &a, p, d, DType::F64, |x, y| {
+                fused_nce_only(x, y, spec.clone())
+            });
             assert!((v - vs).abs() < 1e-12, "{name} view swap");
         }
     }
@@ -352,7 +362,11 @@ fn results_do_not_depend_on_the_thread_count() {
             .num_threads(threads)
             .build()
             .unwrap();
-        pool.install(|| value_and_grads(&a, &b, p, d, DType::F32, |x, y| fused_nce(x, y, spec.clone())))
+        pool.install(|| {
+            value_and_grads(&a, &b, p, d, DType::F32, |x, y| {
+                fused_nce_only(x, y, spec.clone())
+            })
+        })
     };
     let (v1, ga1, gb1) = run(1);
     let (v3, ga3, gb3) = run(3);

@@ -6,6 +6,38 @@ pub enum Error {
     /// An argument or configuration value is out of its documented range.
     #[error("invalid argument: {0}")]
     InvalidArgument(String),
+    /// A tensor does not have the shape an operation needs.
+    #[error("shape mismatch in {what}: expected {expected}, got {got}")]
+    ShapeMismatch {
+        /// Which tensor.
+        what: &'static str,
+        /// The expected shape (dimensions, or a pattern such as `(b, 3, h, w)`).
+        expected: String,
+        /// The shape found.
+        got: String,
+    },
+    /// A list (of inputs, indices, boxes …) does not have the length an operation needs.
+    #[error("length mismatch in {what}: expected {expected}, got {got}")]
+    LengthMismatch {
+        /// Which list.
+        what: &'static str,
+        /// The expected length.
+        expected: usize,
+        /// The length found.
+        got: usize,
+    },
+    /// An input or output that the call needs is absent.
+    #[error("missing {what}")]
+    MissingInput {
+        /// What is missing.
+        what: &'static str,
+    },
+    /// A lock around shared state was poisoned by a panic on another thread.
+    #[error("{what}: lock poisoned")]
+    Poisoned {
+        /// Which state.
+        what: &'static str,
+    },
     /// A tensor operation failed inside candle.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
@@ -20,6 +52,17 @@ pub enum Error {
         /// The underlying I/O error.
         source: std::io::Error,
     },
+}
+
+impl Error {
+    /// A [`Error::ShapeMismatch`] from the expected and found dimensions.
+    pub(crate) fn shape(what: &'static str, expected: impl std::fmt::Debug, got: &[usize]) -> Self {
+        Error::ShapeMismatch {
+            what,
+            expected: format!("{expected:?}"),
+            got: format!("{got:?}"),
+        }
+    }
 }
 
 /// `Result` with calico-models's [`Error`].

@@ -60,12 +60,11 @@ impl ConvFuserConfig {
         let c_in: usize = self.in_channels.iter().sum();
         let row = c_in * 9;
         if random.len() != self.out_channels * row {
-            return Err(Error::InvalidArgument(format!(
-                "conv fuser: weight of {} values for {:?} -> {} channels (3x3)",
-                random.len(),
-                self.in_channels,
-                self.out_channels
-            )));
+            return Err(Error::LengthMismatch {
+                what: "conv fuser 3x3 weight",
+                expected: self.out_channels * row,
+                got: random.len(),
+            });
         }
         let c_last = self.in_channels.last().copied().unwrap_or(0);
         let offset = c_in - c_last;
@@ -86,7 +85,7 @@ impl ConvFuserConfig {
         let data = varmap
             .data()
             .lock()
-            .map_err(|_| Error::InvalidArgument("var map lock poisoned".into()))?;
+            .map_err(|_| Error::Poisoned { what: "var map" })?;
         let var = data.get(weight_name).ok_or_else(|| {
             Error::InvalidArgument(format!("conv fuser: no variable {weight_name} to initialise"))
         })?;
@@ -133,18 +132,15 @@ impl ConvFuser {
     /// - output: `(b, out_channels, nx, ny)`
     pub fn forward_t(&self, inputs: &[&Tensor], train: bool) -> Result<Tensor> {
         if inputs.len() != self.in_channels.len() {
-            return Err(Error::InvalidArgument(format!(
-                "conv fuser: expected {} inputs, got {}",
-                self.in_channels.len(),
-                inputs.len()
-            )));
+            return Err(Error::LengthMismatch {
+                what: "conv fuser inputs",
+                expected: self.in_channels.len(),
+                got: inputs.len(),
+            });
         }
         for (x, &c) in inputs.iter().zip(&self.in_channels) {
             if x.dim(1)? != c {
-                return Err(Error::InvalidArgument(format!(
-                    "conv fuser: input shape {:?} has not {c} channels",
-                    x.dims()
-                )));
+                return Err(Error::shape("conv fuser input", ("b", c, "nx", "ny"), x.dims()));
             }
         }
         let x = Tensor::cat(inputs, 1)?; // (b, Σ c_i, nx, ny)

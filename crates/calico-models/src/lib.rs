@@ -12,14 +12,15 @@
 //!   contrasts (384 ch on 128×128 @ 0.8 m in the nuScenes preset).
 //! - [`camera`]: [`camera::CameraEncoder`] = ResNet-18/50 or Swin-T, `GeneralizedLSSFPN`, and the
 //!   LSS view transform (depth bins, frustum geometry that undoes the image augmentation and applies
-//!   the BEV augmentation, BEV pooling: on the CPU one fused lift + pool custom op, elsewhere an
+//!   the BEV augmentation, BEV pooling: on the CPU one fused lift + pool custom op, its generic twin an
 //!   outer product + `index_add`); its output is the student map of RAD.
 //! - [`fuser::ConvFuser`] (concat → 3×3 conv → BN → ReLU) and [`decoder::BevDecoder`] (SECOND +
 //!   SECONDFPN).
 //! - [`heads`]: [`heads::TransFusionHead`] (heatmap-initialised queries, one transformer decoder
 //!   layer, Hungarian matching via [`heads::linear_sum_assignment`]), [`heads::CenterPointHead`],
 //!   [`heads::BevSegmentationHead`]; box coding ([`heads::BoxCoder`]), Gaussian targets and the
-//!   Gaussian focal, sigmoid focal and L1 losses (the focal losses one fused op each on the CPU).
+//!   Gaussian focal, sigmoid focal and L1 losses (the focal losses one fused op each on the CPU, with
+//!   generic twins).
 //! - [`nn`]: differentiable building blocks candle lacks (LayerNorm, softmax, bilinear upsampling,
 //!   padded max-pool with backward, the map head's bilinear grid resample [`nn::GridResample`], the
 //!   every-variable-gets-a-gradient guard).
@@ -39,6 +40,14 @@
 //! [`nn::Conv2d`]), batch norm + ReLU is one fused custom op with its own backward
 //! ([`nn::BatchNorm2d`]), every conv + BN pair is one op with one backward
 //! ([`nn::Conv2d::forward_bn_t`]), and kernel = stride transposed convolutions run as a GEMM.
+//!
+//! Second design decision: every one of those fused CPU ops has a *generic twin* composed from candle
+//! ops that have a kernel and a backward on every device, and [`calico_ops::use_fused`] picks one per
+//! call (the fused kernel on the CPU in the default `fused` mode; the twin on a GPU and with
+//! `CALICO_OPS=generic`). So a GPU runs exactly what `CALICO_OPS=generic` runs on the CPU, and the tests
+//! (`tests/ops_generic.rs`, `tests/model_generic.rs`) compare every op, and the tiny training step, in
+//! both modes: loss and every gradient. Index tables (pillar slots, frustum voxels, resampling corners)
+//! are computed on the host from host-side batch data and uploaded; no op reads a device tensor back.
 //!
 //! # Example
 //!

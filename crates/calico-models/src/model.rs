@@ -246,15 +246,19 @@ impl BevFusion {
     pub fn forward_t(&self, input: &BevFusionInput, dev: &Device, train: bool) -> Result<BevFusionOutput> {
         let lidar_bev = match (&self.lidar, input.points) {
             (Some(enc), Some(points)) => Some(enc.encode_points(points, dev, train)?),
-            (Some(_), None) => return Err(Error::InvalidArgument("model input: points missing".into())),
+            (Some(_), None) => {
+                return Err(Error::MissingInput {
+                    what: "model input points",
+                });
+            }
             (None, _) => None,
         };
         let camera_bev = match (&self.camera, input.images, input.camera_geometry) {
             (Some(enc), Some(images), Some(geom)) => Some(enc.forward_t(images, geom, train)?),
             (Some(_), _, _) => {
-                return Err(Error::InvalidArgument(
-                    "model input: images or camera geometry missing".into(),
-                ));
+                return Err(Error::MissingInput {
+                    what: "model input images or camera geometry",
+                });
             }
             (None, _, _) => None,
         };
@@ -262,7 +266,11 @@ impl BevFusion {
             (Some(f), Some(c), Some(l)) => f.forward_t(&[c, l], train)?,
             (_, Some(c), None) => c.clone(),
             (_, None, Some(l)) => l.clone(),
-            _ => return Err(Error::InvalidArgument("model: fuser needs both BEV maps".into())),
+            _ => {
+                return Err(Error::MissingInput {
+                    what: "fuser input BEV map",
+                });
+            }
         };
         let bev = match &self.decoder {
             Some(d) => d.forward_t(&fused, train)?,
@@ -294,25 +302,25 @@ impl BevFusion {
             }
             (None, _, _) => None,
             _ => {
-                return Err(Error::InvalidArgument(
-                    "model loss: detection output or boxes missing".into(),
-                ));
+                return Err(Error::MissingInput {
+                    what: "detection output or ground-truth boxes",
+                });
             }
         };
         let map = match (&self.map, &out.map, targets.map) {
             (Some(h), Some(logits), Some(t)) => Some(h.loss(logits, t)?.1),
             (None, _, _) => None,
             _ => {
-                return Err(Error::InvalidArgument(
-                    "model loss: map output or target missing".into(),
-                ));
+                return Err(Error::MissingInput {
+                    what: "map output or map target",
+                });
             }
         };
         let total = match (&object, &map) {
             (Some(a), Some(b)) => (a + b)?,
             (Some(a), None) => a.clone(),
             (None, Some(b)) => b.clone(),
-            (None, None) => return Err(Error::InvalidArgument("model loss: no head".into())),
+            (None, None) => return Err(Error::MissingInput { what: "model head" }),
         };
         Ok(BevFusionLosses { object, map, total })
     }
@@ -327,7 +335,9 @@ impl BevFusion {
             (Some(ObjectHead::CenterPoint(h)), Some(ObjectOutput::CenterPoint(o))) => {
                 h.decode(o, score_threshold, 500)
             }
-            _ => Err(Error::InvalidArgument("model: no detection head output".into())),
+            _ => Err(Error::MissingInput {
+                what: "detection head output",
+            }),
         }
     }
 }

@@ -3,9 +3,6 @@
 
 mod lidar_common;
 
-use calico_geometry::BevAugmentation;
-use calico_geometry::camera::{ImageAugmentation, PinholeCamera};
-use calico_models::camera::{CameraGeometry, CameraView, SampleGeometry};
 use calico_models::config::{BevFusionConfig, DetectionHead, Modality};
 use calico_models::decoder::{BevDecoder, nuscenes_decoder};
 use calico_models::fuser::{ConvFuser, ConvFuserConfig};
@@ -14,8 +11,9 @@ use calico_models::model::{
 };
 use candle_core::{DType, Tensor};
 use candle_nn::VarMap;
-use lidar_common::{assert_all_vars_get_grad, cpu, randn_seeded, synthetic_frame, tiny_lidar_small};
-use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
+use lidar_common::{
+    assert_all_vars_get_grad, cpu, randn_seeded, rig_geometry, synthetic_frame, tiny_lidar_small,
+};
 
 #[test]
 fn fuser_and_decoder_every_var() {
@@ -98,43 +96,6 @@ fn tiny_lidar_centerpoint_every_var() {
     let mut cfg = BevFusionConfig::tiny_lidar_centerpoint(2);
     cfg.lidar = tiny_lidar_small(2, 12.8).lidar;
     lidar_model_step(&cfg);
-}
-
-fn rig_geometry(b: usize, n: usize, h: usize, w: usize) -> CameraGeometry {
-    let resize = w as f64 / 1600.0;
-    let rh = (900.0 * resize) as i32;
-    let aug = ImageAugmentation {
-        resize,
-        resize_dims_wh_px: [w as u32, rh as u32],
-        crop_px: [0, rh - h as i32, w as i32, rh],
-        flip: false,
-        rotate_deg: 0.0,
-    };
-    let samples = (0..b)
-        .map(|_| {
-            let views = [0.0f64, std::f64::consts::PI]
-                .iter()
-                .take(n)
-                .map(|&yaw| {
-                    let (s, c) = yaw.sin_cos();
-                    let r = Matrix3::from_columns(&[
-                        Vector3::new(c, s, 0.0),
-                        Vector3::new(0.0, 0.0, -1.0),
-                        Vector3::new(-s, c, 0.0),
-                    ]);
-                    let iso = Isometry3::from_parts(
-                        Translation3::new(0.0, 0.5, 1.5),
-                        UnitQuaternion::from_matrix(&r),
-                    );
-                    let k = [[1260.0, 0.0, 800.0], [0.0, 1260.0, 450.0], [0.0, 0.0, 1.0]];
-                    let cam = PinholeCamera::from_rows(k, 1600, 900, iso.inverse()).unwrap();
-                    CameraView::new(&cam, &aug)
-                })
-                .collect();
-            SampleGeometry::new(views, &BevAugmentation::identity())
-        })
-        .collect();
-    CameraGeometry { samples }
 }
 
 #[test]

@@ -6,7 +6,7 @@
 //! override applies to it.
 
 use calico_models::model::seeded_var_builder;
-use calico_models::nn::{BatchNorm2d, BatchNormConfig, Conv2d, MomentumOverride};
+use calico_models::nn::{Activation, BatchNorm2d, BatchNormConfig, Conv2d, MomentumOverride};
 use candle_core::{DType, Device, ModuleT, Tensor, Var};
 use candle_nn::{Conv2dConfig, VarBuilder, VarMap};
 
@@ -70,8 +70,8 @@ fn var(vm: &VarMap, name: &str) -> Tensor {
 
 const TRAINED: [&str; 3] = ["conv.weight", "bn.weight", "bn.bias"];
 
-fn check(case: Case, train: bool, relu: bool) {
-    let label = format!("{case:?} train {train} relu {relu}");
+fn check(case: Case, train: bool, act: Activation) {
+    let label = format!("{case:?} train {train} {act:?}");
     let x = Var::from_tensor(
         &seeded(&[2, case.c_in, case.hw[0], case.hw[1]], 5)
             .affine(2.0, 0.3)
@@ -81,13 +81,9 @@ fn check(case: Case, train: bool, relu: bool) {
     let (vm_f, conv_f, bn_f) = block(case);
     let (vm_u, conv_u, bn_u) = block(case);
     let (vm_c, _, _) = block(case);
-    let y_f = conv_f.forward_bn_t(x.as_tensor(), &bn_f, relu, train).unwrap();
+    let y_f = conv_f.forward_bn_t(x.as_tensor(), &bn_f, act, train).unwrap();
     let z_u = conv_u.forward(x.as_tensor()).unwrap();
-    let y_u = if relu {
-        bn_u.forward_relu_t(&z_u, train).unwrap()
-    } else {
-        bn_u.forward_t(&z_u, train).unwrap()
-    };
+    let y_u = bn_u.forward_act_t(&z_u, train, act).unwrap();
     assert_eq!(vals(&y_f), vals(&y_u), "{label}: forward vs the unfused ops");
     let r = seeded(y_f.dims(), 6);
     let g_f = (&y_f * &r).unwrap().sum_all().unwrap().backward().unwrap();
@@ -128,7 +124,11 @@ fn check(case: Case, train: bool, relu: bool) {
     let w_c = var(&vm_c, "conv.weight");
     let z_c = x.as_tensor().conv2d(&w_c, case.k / 2, case.stride, 1, 1).unwrap();
     let y_c = bn_ref.forward_t(&z_c, train).unwrap();
-    let y_c = if relu { y_c.relu().unwrap() } else { y_c };
+    let y_c = if act == Activation::Relu {
+        y_c.relu().unwrap()
+    } else {
+        y_c
+    };
     assert!(
         max_diff(&y_f, &y_c) < 1e-4,
         "{label}: forward vs candle {}",
@@ -195,8 +195,8 @@ const CASES: [Case; 4] = [
 fn fused_conv_bn_matches_the_unfused_ops_and_candle() {
     for case in CASES {
         for train in [true, false] {
-            for relu in [true, false] {
-                check(case, train, relu);
+            for act in [Activation::Relu, Activation::Identity] {
+                check(case, train, act);
             }
         }
     }
@@ -219,7 +219,9 @@ fn fused_conv_bn_is_the_same_for_one_and_many_threads() {
             .build()
             .unwrap();
         pool.install(|| {
-            let y = conv.forward_bn_t(x.as_tensor(), &bn, true, true).unwrap();
+            let y = conv
+                .forward_bn_t(x.as_tensor(), &bn, Activation::Relu, true)
+                .unwrap();
             let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
             let mut out = vec![vals(&y), vals(g.get(x.as_tensor()).unwrap())];
             for name in TRAINED {
@@ -240,7 +242,7 @@ fn momentum_override_applies_to_the_fused_op() {
     let (vm_u, conv_u, bn_u) = block(case);
     {
         let _guard = MomentumOverride::set(1.0).unwrap();
-        conv_f.forward_bn_t(&x, &bn_f, true, true).unwrap();
+        conv_f.forward_bn_t(&x, &bn_f, Activation::Relu, true).unwrap();
         bn_u.forward_relu_t(&conv_u.forward(&x).unwrap(), true).unwrap();
     }
     // Momentum 1: the running mean is the batch mean of the conv output.
@@ -270,7 +272,7 @@ fn f64_and_biased_convs_take_the_unfused_path() {
     let conv = Conv2d::new(3, 4, 3, cfg, vb.pp("conv")).unwrap();
     let bn = BatchNorm2d::new(4, BatchNormConfig::default(), vb.pp("bn")).unwrap();
     let x = seeded(&[1, 3, 6, 7], 9).to_dtype(DType::F64).unwrap();
-    let y = conv.forward_bn_t(&x, &bn, false, false).unwrap();
+    let y = conv.forward_bn_t(&x, &bn, Activation::Identity, false).unwrap();
     let y_ref = bn.forward_t(&conv.forward(&x).unwrap(), false).unwrap();
     assert_eq!(y.dtype(), DType::F64);
     assert_eq!(

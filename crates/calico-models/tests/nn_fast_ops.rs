@@ -3,7 +3,7 @@
 //! models use (NCHW planes, channel-last `(n, c)` token rows spanning several work blocks, train
 //! and eval, with and without the fused ReLU, 1x1 / strided / padded convs, f32 and f64).
 
-use calico_models::nn::{BatchNorm2d, BatchNormConfig, Conv2d};
+use calico_models::nn::{Activation, BatchNorm2d, BatchNormConfig, Conv2d};
 use candle_core::{DType, Device, ModuleT, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 
@@ -23,7 +23,8 @@ fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
 }
 
 /// Our batch norm (fused op) against candle-nn's `BatchNorm` (+ `relu`) sharing the same variables.
-fn check_batch_norm(shape: &[usize], train: bool, relu: bool) {
+fn check_batch_norm(shape: &[usize], train: bool, act: Activation) {
+    let relu = act == Activation::Relu;
     let dev = Device::Cpu;
     let c = shape[1];
     let vm = VarMap::new();
@@ -53,11 +54,7 @@ fn check_batch_norm(shape: &[usize], train: bool, relu: bool) {
         );
     }
     let x = Var::from_tensor(&seeded(shape, 5, DType::F32).affine(3.0, 0.7).unwrap()).unwrap();
-    let y = if relu {
-        ours.forward_relu_t(x.as_tensor(), train).unwrap()
-    } else {
-        ours.forward_t(x.as_tensor(), train).unwrap()
-    };
+    let y = ours.forward_act_t(x.as_tensor(), train, act).unwrap();
     let y_ref = theirs.forward_t(x.as_tensor(), train).unwrap();
     let y_ref = if relu { y_ref.relu().unwrap() } else { y_ref };
     assert!(
@@ -100,10 +97,10 @@ fn check_batch_norm(shape: &[usize], train: bool, relu: bool) {
 #[test]
 fn fused_batch_norm_matches_candle_in_every_layout_and_mode() {
     for train in [true, false] {
-        for relu in [true, false] {
-            check_batch_norm(&[2, 3, 5, 7], train, relu); // short planes, grouped into row blocks
-            check_batch_norm(&[2, 3, 48, 50], train, relu); // long planes, one work item each
-            check_batch_norm(&[20_000, 3], train, relu); // channel-last rows, three row blocks
+        for act in [Activation::Relu, Activation::Identity] {
+            check_batch_norm(&[2, 3, 5, 7], train, act); // short planes, grouped into row blocks
+            check_batch_norm(&[2, 3, 48, 50], train, act); // long planes, one work item each
+            check_batch_norm(&[20_000, 3], train, act); // channel-last rows, three row blocks
         }
     }
 }

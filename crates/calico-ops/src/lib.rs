@@ -9,6 +9,10 @@
 //! - [`use_fused`]: whether an op on a tensor takes its fused CPU kernel (the mode is `Fused` and the tensor
 //!   lives on the CPU); every other case takes the generic path.
 //! - [`OpsMode::from_env`]: parses `CALICO_OPS` and reports a bad value, so a program can refuse it up front.
+//! - `testing` (cargo feature `testing`, for dev-dependencies): `testing::compare_modes` runs a computation
+//!   in both modes and compares its loss and the gradient of every variable.
+//! - Cargo features `cuda`, `cudnn`, `nccl`: candle's backends, passed on by the model, loss and training crates
+//!   up to xtask.
 //!
 //! A key design decision: a GPU runs exactly the path that `CALICO_OPS=generic` runs on the CPU. So the
 //! generic twin of every fused op is tested against it on the CPU (losses and every gradient), and a CUDA
@@ -32,22 +36,14 @@ use std::sync::OnceLock;
 
 use candle_core::Tensor;
 
+mod error;
+#[cfg(feature = "testing")]
+pub mod testing;
+
+pub use error::{Error, Result};
+
 /// The environment variable that sets the process-wide [`OpsMode`].
 pub const OPS_ENV: &str = "CALICO_OPS";
-
-/// The one error type of calico-ops.
-#[derive(Debug, thiserror::Error)]
-pub enum Error {
-    /// `CALICO_OPS` holds something other than `fused` or `generic`.
-    #[error("{OPS_ENV}={value:?}: expected `fused` or `generic`")]
-    BadMode {
-        /// The value found.
-        value: String,
-    },
-}
-
-/// `Result` with calico-ops's [`Error`].
-pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 /// Which implementation of an op runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]

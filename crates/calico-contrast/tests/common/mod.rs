@@ -1,7 +1,8 @@
 //! Shared helpers of the integration tests: seeded features and gradient extraction.
 #![allow(dead_code)]
 
-use calico_contrast::Result;
+use calico_contrast::{NceSpec, Result, masked_nce};
+use calico_ops::{OpsMode, with_ops_mode};
 use candle_core::{DType, Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -15,6 +16,11 @@ pub fn features(p: usize, d: usize, seed: u64) -> Vec<f64> {
         row.iter_mut().for_each(|x| *x /= n);
     }
     v
+}
+
+/// [`masked_nce`] with the fused CPU op, whatever `CALICO_OPS` says.
+pub fn fused_nce_only(a: &Tensor, b: &Tensor, spec: NceSpec) -> Result<Tensor> {
+    with_ops_mode(OpsMode::Fused, || masked_nce(a, b, spec))
 }
 
 /// A variable from row-major data.

@@ -195,10 +195,11 @@ pub fn frustum_indices(
 pub fn bev_pool(features: &Tensor, voxel: &Tensor, n_voxels: usize) -> Result<Tensor> {
     let (p, c) = features.dims2()?;
     if voxel.dims1()? != p {
-        return Err(Error::InvalidArgument(format!(
-            "bev pool: {p} feature rows but {} indices",
-            voxel.dims1()?
-        )));
+        return Err(Error::LengthMismatch {
+            what: "bev pool voxel indices",
+            expected: p,
+            got: voxel.dims1()?,
+        });
     }
     let acc = Tensor::zeros((n_voxels + 1, c), features.dtype(), features.device())?;
     let acc = acc.index_add(voxel, features, 0)?; // (n_voxels + 1, c)

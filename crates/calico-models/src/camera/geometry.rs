@@ -111,9 +111,11 @@ impl CameraGeometry {
     pub fn check(&self, b: usize, n: usize) -> Result<()> {
         if self.samples.len() != b || self.samples.iter().any(|s| s.cameras.len() != n) {
             let got: Vec<usize> = self.samples.iter().map(|s| s.cameras.len()).collect();
-            return Err(Error::InvalidArgument(format!(
-                "camera geometry: images have {b} samples x {n} cameras, geometry has cameras per sample {got:?}"
-            )));
+            return Err(Error::ShapeMismatch {
+                what: "camera geometry (cameras per sample)",
+                expected: format!("{:?}", vec![n; b]),
+                got: format!("{got:?}"),
+            });
         }
         Ok(())
     }

@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use super::bev_pool::{Frustum, FrustumIndices, PoolGrid, bev_pool, frustum_indices};
 use super::geometry::CameraGeometry;
 use super::lift_pool::LiftPool;
-use crate::nn::{BatchNorm2d, BatchNormConfig, Conv2d, softmax};
+use crate::nn::{Activation, BatchNorm2d, BatchNormConfig, Conv2d, softmax};
 use crate::{Error, Result};
 
 /// `LSSTransform` hyper-parameters.
@@ -203,16 +203,27 @@ impl LssTransform {
             || idx.voxel.len() != points
             || idx.n_voxels != b * nx * ny * nz
         {
-            return Err(Error::InvalidArgument(format!(
-                "lss pool: depth {:?}, context {:?}, {} indices for {b} samples do not match D = {}, features {:?}",
-                depth.dims(),
-                context.dims(),
-                idx.voxel.len(),
-                self.frustum.depth_bins(),
-                self.cfg.feature_size_hw
-            )));
+            return Err(Error::ShapeMismatch {
+                what: "lss pool depth, context and voxel indices",
+                expected: format!(
+                    "depth (b·n, {}, {}, {}), context (b·n, c, ..), {} indices, {} voxels",
+                    self.frustum.depth_bins(),
+                    self.cfg.feature_size_hw[0],
+                    self.cfg.feature_size_hw[1],
+                    points,
+                    b * nx * ny * nz
+                ),
+                got: format!(
+                    "depth {:?}, context {:?}, {} indices, {} voxels",
+                    depth.dims(),
+                    context.dims(),
+                    idx.voxel.len(),
+                    idx.n_voxels
+                ),
+            });
         }
-        let fused = depth.device().is_cpu() && depth.dtype() == DType::F32 && context.dtype() == DType::F32;
+        let fused =
+            calico_ops::use_fused(depth) && depth.dtype() == DType::F32 && context.dtype() == DType::F32;
         let ctx = context.permute((0, 2, 3, 1))?.contiguous()?; // (bn, fh, fw, c), small
         let bev = if fused {
             // One op: no (bn, d, fh, fw, c) frustum tensor, no index_add (see `lift_pool.rs`).
@@ -270,7 +281,7 @@ impl LssTransform {
     pub fn downsample_bev(&self, bev: &Tensor, train: bool) -> Result<Tensor> {
         let mut bev = bev.clone();
         for (conv, bn) in &self.downsample {
-            bev = conv.forward_bn_t(&bev, bn, true, train)?;
+            bev = conv.forward_bn_t(&bev, bn, Activation::Relu, train)?;
         }
         Ok(bev)
     }

@@ -95,10 +95,11 @@ impl GeneralizedLssFpn {
     pub fn forward_t(&self, xs: &[Tensor], train: bool) -> Result<Vec<Tensor>> {
         let n = self.lateral_convs.len() + 1;
         if xs.len() != n {
-            return Err(Error::InvalidArgument(format!(
-                "lss fpn: expected {n} input maps, got {}",
-                xs.len()
-            )));
+            return Err(Error::LengthMismatch {
+                what: "lss fpn input maps",
+                expected: n,
+                got: xs.len(),
+            });
         }
         let mut laterals: Vec<Tensor> = xs.to_vec();
         for i in (0..n - 1).rev() {

@@ -178,9 +178,9 @@ impl CameraEncoder {
         let feats = self.backbone_features(images, train)?;
         let mut outs = self.neck.forward_t(&feats, train)?;
         if outs.is_empty() {
-            return Err(Error::InvalidArgument(
-                "camera encoder: neck returned no map".into(),
-            ));
+            return Err(Error::MissingInput {
+                what: "camera encoder neck output",
+            });
         }
         Ok(outs.swap_remove(0))
     }
@@ -190,12 +190,12 @@ impl CameraEncoder {
     pub fn forward_t(&self, images: &Tensor, geometry: &CameraGeometry, train: bool) -> Result<Tensor> {
         let (b, n, c, h, w) = images.dims5()?;
         if c != 3 || [h, w] != self.cfg.vtransform.image_size_hw_px {
-            return Err(Error::InvalidArgument(format!(
-                "camera encoder: images {:?}, expected (b, n, 3, {h_exp}, {w_exp})",
+            let [h_exp, w_exp] = self.cfg.vtransform.image_size_hw_px;
+            return Err(Error::shape(
+                "camera images",
+                ("b", "n", 3, h_exp, w_exp),
                 images.dims(),
-                h_exp = self.cfg.vtransform.image_size_hw_px[0],
-                w_exp = self.cfg.vtransform.image_size_hw_px[1]
-            )));
+            ));
         }
         geometry.check(b, n)?;
         let x = self.image_features(&images.reshape((b * n, c, h, w))?, train)?; // (b*n, 256, fh, fw)

@@ -10,7 +10,7 @@ use candle_core::Tensor;
 use candle_nn::{Conv2dConfig, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use crate::nn::{BatchNorm2d, BatchNormConfig, Conv2d, max_pool2d};
+use crate::nn::{Activation, BatchNorm2d, BatchNormConfig, Conv2d, max_pool2d};
 use crate::{Error, Result};
 
 /// The residual block type.
@@ -155,10 +155,19 @@ impl Block {
         let mut y = x.clone();
         let last = self.convs.len() - 1;
         for (i, (c, bn)) in self.convs.iter().enumerate() {
-            y = c.forward_bn_t(&y, bn, i != last, train)?;
+            y = c.forward_bn_t(
+                &y,
+                bn,
+                if i != last {
+                    Activation::Relu
+                } else {
+                    Activation::Identity
+                },
+                train,
+            )?;
         }
         let identity = match &self.downsample {
-            Some((c, bn)) => c.forward_bn_t(x, bn, false, train)?,
+            Some((c, bn)) => c.forward_bn_t(x, bn, Activation::Identity, train)?,
             None => x.clone(),
         };
         Ok((y + identity)?.relu()?)
@@ -211,7 +220,7 @@ impl ResNet {
     /// # Shapes
     /// `x: (b, 3, h, w)` -> one `(b, c_i, h / s_i, w / s_i)` per out index (`s_i = 4 * 2^i`).
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Vec<Tensor>> {
-        let x = self.conv1.forward_bn_t(x, &self.bn1, true, train)?; // (b, w, h/2, w/2)
+        let x = self.conv1.forward_bn_t(x, &self.bn1, Activation::Relu, train)?; // (b, w, h/2, w/2)
         let mut x = max_pool2d(&x, 3, 2, 1)?; // (b, w, h/4, w/4)
         let mut outs = Vec::with_capacity(self.out_indices.len());
         for (i, stage) in self.stages.iter().enumerate() {

@@ -12,7 +12,7 @@ use candle_nn::{Conv2dConfig, VarBuilder};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::nn::{BatchNorm2d, BatchNormConfig, Conv2d};
+use crate::nn::{Activation, BatchNorm2d, BatchNormConfig, Conv2d};
 use crate::{Error, Result};
 
 /// BatchNorm of mmcv's default `BN1d`/`BN2d` (eps 1e-5, momentum 0.1).
@@ -125,7 +125,7 @@ impl ConvModule2d {
     }
 
     pub(crate) fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.conv.forward_bn_t(x, &self.bn, true, train)
+        self.conv.forward_bn_t(x, &self.bn, Activation::Relu, train)
     }
 }
 

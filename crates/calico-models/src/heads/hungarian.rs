@@ -12,10 +12,11 @@ use crate::{Error, Result};
 /// Costs must be finite.
 pub fn linear_sum_assignment(cost: &[f32], rows: usize, cols: usize) -> Result<Vec<Option<usize>>> {
     if rows.checked_mul(cols) != Some(cost.len()) {
-        return Err(Error::InvalidArgument(format!(
-            "hungarian: cost has {} entries, expected {rows}x{cols}",
-            cost.len()
-        )));
+        return Err(Error::LengthMismatch {
+            what: "hungarian cost matrix",
+            expected: rows.saturating_mul(cols),
+            got: cost.len(),
+        });
     }
     if let Some(bad) = cost.iter().find(|c| !c.is_finite()) {
         return Err(Error::InvalidArgument(format!(

@@ -1,11 +1,11 @@
 //! Losses of the detection and segmentation heads: Gaussian focal (CenterNet, Zhou et al. 2019),
 //! sigmoid focal (Lin et al., "Focal Loss for Dense Object Detection", ICCV 2017) and weighted L1.
 //!
-//! The focal losses run as one fused custom op with its own backward on the CPU (f32; see
-//! `nn/focal.rs`): one pass forward, one pass backward, f64 partial sums in a fixed order. The
-//! `*_composed` versions build the same losses from primitive candle ops (every one with a
-//! gradient): the path on other devices and dtypes, and the reference the fused ops are tested
-//! against.
+//! The focal losses run as one fused custom op with its own backward where
+//! [`calico_ops::use_fused`] holds (f32; see `nn/focal.rs`): one pass forward, one pass backward, f64
+//! partial sums in a fixed order. The `*_composed` versions, their generic twins, build the same
+//! losses from primitive candle ops (every one with a kernel and a gradient on every device): the path
+//! in the generic mode, on other devices and dtypes.
 
 use candle_core::{DType, Tensor, Var};
 
@@ -14,7 +14,7 @@ use crate::nn::focal::{FocalKind, FocalLoss};
 
 /// Whether the fused CPU op applies to `logits` / `target`.
 fn fused(logits: &Tensor, target: &Tensor) -> bool {
-    logits.device().is_cpu()
+    calico_ops::use_fused(logits)
         && logits.dtype() == DType::F32
         && target.dtype() == DType::F32
         && logits.elem_count() > 0
@@ -28,13 +28,9 @@ fn focal_sums(logits: &Tensor, target: &Tensor, kind: FocalKind, b: usize, k: us
     Ok(x.apply_op2(&t, FocalLoss { kind, groups: k })?)
 }
 
-fn check_same_shape(what: &str, logits: &Tensor, target: &Tensor) -> Result<()> {
+fn check_same_shape(what: &'static str, logits: &Tensor, target: &Tensor) -> Result<()> {
     if logits.dims() != target.dims() {
-        return Err(crate::Error::InvalidArgument(format!(
-            "{what}: logits {:?} vs target {:?}",
-            logits.dims(),
-            target.dims()
-        )));
+        return Err(crate::Error::shape(what, logits.dims(), target.dims()));
     }
     Ok(())
 }
@@ -57,14 +53,14 @@ fn log_sigmoids(logits: &Tensor) -> Result<(Tensor, Tensor)> {
 /// # Shapes
 /// - `logits`, `target`: any shape, equal; output: scalar
 pub fn gaussian_focal_loss_sum(logits: &Tensor, target: &Tensor) -> Result<Tensor> {
+    check_same_shape("gaussian focal loss target", logits, target)?;
     if fused(logits, target) {
-        check_same_shape("gaussian focal loss", logits, target)?;
         return Ok(focal_sums(logits, target, FocalKind::Gaussian, 1, 1)?.reshape(())?);
     }
     gaussian_focal_loss_sum_composed(logits, target)
 }
 
-/// [`gaussian_focal_loss_sum`] composed from primitive candle ops.
+/// [`gaussian_focal_loss_sum`] composed from primitive candle ops (the generic twin).
 pub fn gaussian_focal_loss_sum_composed(logits: &Tensor, target: &Tensor) -> Result<Tensor> {
     let p = candle_nn::ops::sigmoid(logits)?.clamp(1e-4f32, 1.0 - 1e-4)?;
     let pos = target.ge(1.0 - 1e-6)?.to_dtype(logits.dtype())?;
@@ -88,8 +84,8 @@ pub fn sigmoid_focal_loss_sum(
     gamma: f32,
     alpha: Option<f32>,
 ) -> Result<Tensor> {
+    check_same_shape("sigmoid focal loss target", logits, target)?;
     if fused(logits, target) {
-        check_same_shape("sigmoid focal loss", logits, target)?;
         return Ok(focal_sums(logits, target, sigmoid_kind(gamma, alpha), 1, 1)?.reshape(())?);
     }
     sigmoid_focal_loss_sum_composed(logits, target, gamma, alpha)
@@ -114,26 +110,29 @@ pub fn sigmoid_focal_loss_per_class(
     gamma: f32,
     alpha: Option<f32>,
 ) -> Result<Tensor> {
-    check_same_shape("sigmoid focal loss", logits, target)?;
+    check_same_shape("sigmoid focal loss target", logits, target)?;
     let (b, k) = (logits.dim(0)?, logits.dim(1)?);
     if fused(logits, target) {
         return focal_sums(logits, target, sigmoid_kind(gamma, alpha), b, k);
     }
-    let per: Vec<Tensor> = (0..k)
-        .map(|c| {
-            sigmoid_focal_loss_sum_composed(&logits.narrow(1, c, 1)?, &target.narrow(1, c, 1)?, gamma, alpha)
-        })
-        .collect::<Result<_>>()?;
-    Ok(Tensor::stack(&per, 0)?)
+    // The generic twin: the element-wise terms, summed over every axis but the class axis.
+    let terms = sigmoid_focal_terms(logits, target, gamma, alpha)?;
+    let axes: Vec<usize> = (0..terms.rank()).filter(|&d| d != 1).collect();
+    Ok(terms.sum(axes.as_slice())?)
 }
 
-/// [`sigmoid_focal_loss_sum`] composed from primitive candle ops.
+/// [`sigmoid_focal_loss_sum`] composed from primitive candle ops (the generic twin).
 pub fn sigmoid_focal_loss_sum_composed(
     logits: &Tensor,
     target: &Tensor,
     gamma: f32,
     alpha: Option<f32>,
 ) -> Result<Tensor> {
+    Ok(sigmoid_focal_terms(logits, target, gamma, alpha)?.sum_all()?)
+}
+
+/// The element-wise sigmoid focal loss terms (same shape as `logits`), from primitive candle ops.
+fn sigmoid_focal_terms(logits: &Tensor, target: &Tensor, gamma: f32, alpha: Option<f32>) -> Result<Tensor> {
     let p = candle_nn::ops::sigmoid(logits)?;
     let (log_p, log_1mp) = log_sigmoids(logits)?;
     let one_m_p = (1.0 - &p)?;
@@ -143,7 +142,7 @@ pub fn sigmoid_focal_loss_sum_composed(
     };
     let pos = ((target * one_m_p.powf(gamma as f64)?)? * log_p)?.affine(a_pos, 0.0)?;
     let neg = (((1.0 - target)? * p.powf(gamma as f64)?)? * log_1mp)?.affine(a_neg, 0.0)?;
-    Ok((pos + neg)?.sum_all()?.neg()?)
+    Ok((pos + neg)?.neg()?)
 }
 
 /// Weighted L1: `Σ w·|pred - target|`.

@@ -119,11 +119,7 @@ impl BevSegmentationHead {
     /// - `logits`, `target`: `(b, num_classes, nx_out, ny_out)`, target in {0, 1}
     pub fn loss(&self, logits: &Tensor, target: &Tensor) -> Result<(Vec<Tensor>, Tensor)> {
         if logits.dims() != target.dims() {
-            return Err(Error::InvalidArgument(format!(
-                "segmentation loss: logits {:?} vs target {:?}",
-                logits.dims(),
-                target.dims()
-            )));
+            return Err(Error::shape("segmentation target", logits.dims(), target.dims()));
         }
         let (b, k, nx, ny) = logits.dims4()?;
         let per_elem = (b * nx * ny) as f64;

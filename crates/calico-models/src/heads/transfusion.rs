@@ -266,9 +266,11 @@ impl TransFusionHead {
         let (b, _, nx, ny) = x.dims4()?;
         let (g_nx, g_ny) = (self.coder.grid.nx, self.coder.grid.ny);
         if (nx, ny) != (g_nx, g_ny) {
-            return Err(Error::InvalidArgument(format!(
-                "transfusion: input grid {nx}x{ny} != configured {g_nx}x{g_ny}"
-            )));
+            return Err(Error::shape(
+                "transfusion input",
+                ("b", "c", g_nx, g_ny),
+                x.dims(),
+            ));
         }
         let k = self.cfg.num_classes;
         let feat = self.shared_conv.forward(x)?; // (b, h, nx, ny)
@@ -343,10 +345,11 @@ impl TransFusionHead {
     pub fn loss(&self, out: &TransFusionOutput, gts: &[Vec<GtBox>]) -> Result<TransFusionLosses> {
         let (b, n, _) = out.box_code.dims3()?;
         if gts.len() != b {
-            return Err(Error::InvalidArgument(format!(
-                "transfusion loss: {} gt lists for batch {b}",
-                gts.len()
-            )));
+            return Err(Error::LengthMismatch {
+                what: "transfusion ground-truth lists",
+                expected: b,
+                got: gts.len(),
+            });
         }
         let dev = out.box_code.device();
         let k = self.cfg.num_classes;
@@ -415,9 +418,12 @@ impl TransFusionHead {
                 if score < score_threshold {
                     continue;
                 }
-                let code: [f32; CODE_SIZE] = code.as_slice().try_into().map_err(|_| {
-                    Error::InvalidArgument(format!("transfusion decode: code of length {}", code.len()))
-                })?;
+                let code: [f32; CODE_SIZE] =
+                    code.as_slice().try_into().map_err(|_| Error::LengthMismatch {
+                        what: "transfusion box code",
+                        expected: CODE_SIZE,
+                        got: code.len(),
+                    })?;
                 dets.push(Detection {
                     bbox: self.coder.decode(&code),
                     label,

@@ -8,7 +8,7 @@ use candle_core::Tensor;
 use candle_nn::{Conv2dConfig, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use crate::nn::{BatchNorm2d, BatchNormConfig, Conv2d, conv_transpose_k_eq_s};
+use crate::nn::{Activation, BatchNorm2d, BatchNormConfig, Conv2d, conv_transpose_k_eq_s};
 
 use crate::{Error, Result};
 
@@ -42,7 +42,7 @@ impl ConvBnRelu {
     /// # Shapes
     /// - `x`: `(b, c_in, h, w)`; output `(b, c_out, h / stride, w / stride)`
     pub(crate) fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.conv.forward_bn_t(x, &self.bn, true, train)
+        self.conv.forward_bn_t(x, &self.bn, Activation::Relu, train)
     }
 }
 
@@ -266,11 +266,11 @@ impl SecondFpn {
     /// - output: `(b, Σ out_channels, h_0 · upsample_strides[0], …)`
     pub fn forward_t(&self, xs: &[Tensor], train: bool) -> Result<Tensor> {
         if xs.len() != self.branches.len() {
-            return Err(Error::InvalidArgument(format!(
-                "second_fpn: expected {} inputs, got {}",
-                self.branches.len(),
-                xs.len()
-            )));
+            return Err(Error::LengthMismatch {
+                what: "second fpn input maps",
+                expected: self.branches.len(),
+                got: xs.len(),
+            });
         }
         let mut outs = Vec::with_capacity(xs.len());
         for (x, (resample, bn)) in xs.iter().zip(&self.branches) {
@@ -278,7 +278,7 @@ impl SecondFpn {
                 Resample::Up { weight, s } => {
                     bn.forward_relu_t(&conv_transpose_k_eq_s(x, weight, *s)?, train)?
                 }
-                Resample::Down(conv) => conv.forward_bn_t(x, bn, true, train)?,
+                Resample::Down(conv) => conv.forward_bn_t(x, bn, Activation::Relu, train)?,
             };
             outs.push(y); // (b, c_out_i, h, w)
         }

@@ -1,17 +1,23 @@
-//! Max over contiguous row segments (the points of each pillar) as a custom candle op whose
-//! backward routes each output gradient to the row that held the maximum (PyTorch's `max`
-//! convention, first maximum on ties). Parallel over segments with rayon.
+//! Max over contiguous row segments (the points of each pillar). Where [`calico_ops::use_fused`]
+//! holds (f32) it is a custom candle op whose backward routes each output gradient to the row that
+//! held the maximum (PyTorch's `max` convention, first maximum on ties), parallel over segments with
+//! rayon. Everywhere else the generic twin runs: the original PointPillars padded-pillar max, a
+//! `(p, max_points, c)` view gathered through a padded row table built on the host from the offsets
+//! (padded slots masked to `-inf`), the first maximum's slot found without a gradient, and the value
+//! taken from the input by `gather` (so the gradient reaches the same row as the fused op's, ties
+//! included).
 
 use std::sync::{Arc, Mutex};
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
+use crate::nn::first_max_index;
 use crate::{Error, Result};
 
 /// Row-wise maximum of `x: (n, c)` over the segments `offsets[s]..offsets[s + 1]` → `(s, c)`.
 ///
-/// Every segment must be non-empty. CPU f32 only.
+/// Every segment must be non-empty. Any device and float dtype (fused on the CPU in f32).
 pub fn segment_max(x: &Tensor, offsets: &[usize]) -> Result<Tensor> {
     let (n, _) = x.dims2()?;
     let empty = n == 0 && offsets == [0];
@@ -23,14 +29,49 @@ pub fn segment_max(x: &Tensor, offsets: &[usize]) -> Result<Tensor> {
             offsets.len()
         )));
     }
-    if !x.device().is_cpu() || x.dtype() != DType::F32 {
-        return Err(Error::InvalidArgument("segment max: CPU f32 only".into()));
+    if !(calico_ops::use_fused(x) && x.dtype() == DType::F32) {
+        return segment_max_generic(x, offsets);
     }
     let op = SegmentMax {
         offsets: Arc::new(offsets.to_vec()),
         argmax: Arc::new(Mutex::new(Vec::new())),
     };
     Ok(x.contiguous()?.apply_op1_arc(Arc::new(Box::new(op)))?)
+}
+
+/// The generic twin of [`segment_max`] (offsets already checked).
+fn segment_max_generic(x: &Tensor, offsets: &[usize]) -> Result<Tensor> {
+    let (_, c) = x.dims2()?;
+    let segs = offsets.len().saturating_sub(1);
+    if segs == 0 {
+        return Ok(Tensor::zeros((0, c), x.dtype(), x.device())?);
+    }
+    let width = offsets.windows(2).map(|w| w[1] - w[0]).max().unwrap_or(1);
+    // Host-side tables from the offsets: the row of every slot (padded slots repeat the segment's first
+    // row) and a mask that is -inf on the padded slots.
+    let mut rows = Vec::with_capacity(segs * width);
+    let mut pad = Vec::with_capacity(segs * width);
+    for w in offsets.windows(2) {
+        for j in 0..width {
+            let real = w[0] + j < w[1];
+            rows.push(if real { (w[0] + j) as u32 } else { w[0] as u32 });
+            pad.push(if real { 0f32 } else { f32::NEG_INFINITY });
+        }
+    }
+    let dev = x.device();
+    let rows = Tensor::from_vec(rows, segs * width, dev)?;
+    let pad = Tensor::from_vec(pad, (segs, width, 1), dev)?.to_dtype(x.dtype())?;
+    let first: Vec<u32> = offsets[..segs].iter().map(|&o| o as u32).collect();
+    let first = Tensor::from_vec(first, (segs, 1), dev)?;
+    // (p, width, c), no gradient: only the slot of each maximum is needed from it.
+    let padded = x
+        .detach()
+        .index_select(&rows, 0)?
+        .reshape((segs, width, c))?
+        .broadcast_add(&pad)?;
+    let slot = first_max_index(&padded, 1)?.squeeze(1)?; // (p, c)
+    let row = slot.broadcast_add(&first)?.contiguous()?; // (p, c): the input row of each maximum
+    Ok(x.contiguous()?.gather(&row, 0)?)
 }
 
 struct SegmentMax {

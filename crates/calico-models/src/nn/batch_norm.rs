@@ -1,27 +1,53 @@
 //! 2-D batch normalisation with train/eval modes (PyTorch `nn.BatchNorm2d`).
 //!
-//! On the CPU (f32) training and evaluation run as one fused custom op (`batch_norm_op.rs`),
-//! optionally with the following ReLU; other devices and dtypes use candle-nn's `BatchNorm`.
+//! Where [`calico_ops::use_fused`] holds (CPU, the default `fused` mode; f32) training and evaluation
+//! run as one fused custom op (`batch_norm_op.rs`), optionally with the following ReLU. Everywhere else
+//! (a GPU, `CALICO_OPS=generic`, other dtypes) the generic twin runs: the same maths composed from
+//! candle ops that have a kernel and a backward on every device (`mean_keepdim`, `sqr`, `sqrt`,
+//! broadcast arithmetic, `relu`), the gradient flowing through the batch mean and variance, and the
+//! running statistics blended on the device (no host round trip).
 //!
-//! candle-nn's `BatchNorm::forward_t(x, true)` normalises with the biased batch variance, lets the
-//! gradient flow through the batch mean and variance, and updates the running mean and the
-//! *unbiased* running variance with `running = (1 - momentum) * running + momentum * batch`, exactly
-//! as PyTorch does (checked in `tests/nn_blocks.rs`). This wrapper only fixes the config and the
-//! parameter names (`weight`, `bias`, `running_mean`, `running_var`). The running statistics are
-//! `Var`s in the `VarMap` (so they are saved with the weights) but never receive a gradient; see
-//! [`crate::nn::is_running_stat`].
+//! Both normalise with the biased batch variance and update the running mean and the *unbiased*
+//! running variance with `running = (1 - momentum) * running + momentum * batch`, exactly as PyTorch
+//! does (checked in `tests/nn_blocks.rs`). The parameters carry candle-nn's names (`weight`, `bias`,
+//! `running_mean`, `running_var`). The running statistics are `Var`s in the `VarMap` (so they are
+//! saved with the weights) but never receive a gradient; see [`crate::nn::is_running_stat`].
 
 use std::cell::Cell;
 use std::sync::{Arc, Mutex};
 
 use candle_core::{DType, Tensor, Var};
-use candle_nn::{ModuleT, VarBuilder};
+use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use super::Conv2d;
 use super::batch_norm_op::{BatchNormOp, Stats};
 use super::conv_bn_op::ConvBnOp;
 use crate::{Error, Result};
+
+/// What follows the normalisation: nothing, or a ReLU fused into the same pass.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Activation {
+    /// The normalised values as they are.
+    #[default]
+    Identity,
+    /// `max(0, ·)` of the normalised values.
+    Relu,
+}
+
+impl Activation {
+    /// Applies the activation with candle ops (the generic paths). The ReLU is `y · [y > 0]`, not candle's
+    /// `relu`, whose backward passes the gradient where `y == 0`: the fused ops (and PyTorch) give it none.
+    pub(crate) fn apply(self, y: Tensor) -> Result<Tensor> {
+        Ok(match self {
+            Activation::Identity => y,
+            Activation::Relu => {
+                let on = y.gt(0.0)?.to_dtype(y.dtype())?;
+                (y * on)?
+            }
+        })
+    }
+}
 
 /// Batch-norm hyper-parameters.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -115,7 +141,6 @@ where
 /// Batch normalisation over the channel axis of `(b, c, ..)` tensors.
 #[derive(Debug, Clone)]
 pub struct BatchNorm2d {
-    inner: candle_nn::BatchNorm,
     weight: Tensor,
     bias: Tensor,
     running_mean: Var,
@@ -136,12 +161,13 @@ impl BatchNorm2d {
         let (weight, bias) = inner
             .weight_and_bias()
             .map(|(w, b)| (w.clone(), b.clone()))
-            .ok_or_else(|| Error::InvalidArgument("batch norm: affine parameters missing".into()))?;
+            .ok_or(Error::MissingInput {
+                what: "batch norm affine parameters",
+            })?;
         // Variables from a VarMap share storage with it, so `set` updates the saved statistics.
         let running_mean = Var::from_tensor(inner.running_mean())?;
         let running_var = Var::from_tensor(inner.running_var())?;
         Ok(Self {
-            inner,
             weight,
             bias,
             running_mean,
@@ -156,48 +182,48 @@ impl BatchNorm2d {
     /// # Shapes
     /// `x: (b, c, ..)` -> same shape
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.forward_impl(x, train, false)
+        self.forward_act_t(x, train, Activation::Identity)
     }
 
-    /// `relu(batch_norm(x))`, fused into one pass on the CPU in training.
+    /// `relu(batch_norm(x))`, fused into one pass on the CPU.
     ///
     /// # Shapes
     /// `x: (b, c, ..)` -> same shape
     pub fn forward_relu_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.forward_impl(x, train, true)
+        self.forward_act_t(x, train, Activation::Relu)
     }
 
-    fn forward_impl(&self, x: &Tensor, train: bool, relu: bool) -> Result<Tensor> {
-        let fused = x.device().is_cpu() && x.dtype() == DType::F32 && x.rank() >= 2;
-        if !fused && train && MomentumOverride::current().is_some() {
-            let y = self.forward_recalibrate(x)?;
-            return Ok(if relu { y.relu()? } else { y });
-        }
+    /// `act(batch_norm(x))`: the fused op where [`calico_ops::use_fused`] holds (f32), else the generic
+    /// twin ([`BatchNorm2d::forward_generic`]).
+    ///
+    /// # Shapes
+    /// `x: (b, c, ..)` -> same shape
+    pub fn forward_act_t(&self, x: &Tensor, train: bool, act: Activation) -> Result<Tensor> {
+        let fused = calico_ops::use_fused(x) && x.dtype() == DType::F32 && x.rank() >= 2;
         if !fused {
-            let y = self.inner.forward_t(x, train)?;
-            return Ok(if relu { y.relu()? } else { y });
+            return self.forward_generic(x, train, act);
         }
-        let (op, stats) = self.op(train, relu)?;
+        let (op, stats) = self.op(train, act)?;
         let y = x.contiguous()?.apply_op3(&self.weight, &self.bias, op)?;
         self.finish(&stats, train)?;
         Ok(y)
     }
 
-    /// `bn(conv(x))` [+ ReLU]: on the CPU (f32, a conv without bias, dilation 1, one group) one
-    /// fused op (`conv_bn_op.rs`) whose backward skips one full-size gradient accumulation;
-    /// otherwise the two layers in turn. Same results either way.
+    /// `act(bn(conv(x)))`: where [`calico_ops::use_fused`] holds (f32, a conv without bias, dilation
+    /// 1, one group) one fused op (`conv_bn_op.rs`) whose backward skips one full-size gradient
+    /// accumulation; otherwise the two layers in turn. Same results either way.
     pub(crate) fn forward_conv_t(
         &self,
         conv: &Conv2d,
         x: &Tensor,
         train: bool,
-        relu: bool,
+        act: Activation,
     ) -> Result<Tensor> {
         let geo = match conv.fused_geometry(x) {
             Some(geo) if x.dtype() == DType::F32 && self.weight.dtype() == DType::F32 => geo,
-            _ => return self.forward_impl(&conv.forward(x)?, train, relu),
+            _ => return self.forward_act_t(&conv.forward(x)?, train, act),
         };
-        let (bn, stats) = self.op(train, relu)?;
+        let (bn, stats) = self.op(train, act)?;
         let gb = Tensor::cat(&[&self.weight, &self.bias], 0)?;
         let w = conv.inner().weight().contiguous()?;
         let y = x.contiguous()?.apply_op3(&w, &gb, ConvBnOp::new(geo, bn))?;
@@ -206,7 +232,7 @@ impl BatchNorm2d {
     }
 
     /// The fused op for this layer: batch statistics when `train`, else the running ones.
-    fn op(&self, train: bool, relu: bool) -> Result<(BatchNormOp, Arc<Mutex<Option<Stats>>>)> {
+    fn op(&self, train: bool, act: Activation) -> Result<(BatchNormOp, Arc<Mutex<Option<Stats>>>)> {
         let running = if train {
             None
         } else {
@@ -221,7 +247,7 @@ impl BatchNorm2d {
         let stats = Arc::new(Mutex::new(None));
         let op = BatchNormOp {
             eps: self.cfg.eps,
-            relu,
+            relu: act == Activation::Relu,
             running,
             stats: stats.clone(),
         };
@@ -233,7 +259,9 @@ impl BatchNorm2d {
         if train {
             let st = stats
                 .lock()
-                .map_err(|_| Error::InvalidArgument("batch norm stats poisoned".into()))?
+                .map_err(|_| Error::Poisoned {
+                    what: "batch norm statistics",
+                })?
                 .clone()
                 .ok_or_else(|| Error::InvalidArgument("batch norm: forward produced no statistics".into()))?;
             self.update_running(&st)?;
@@ -241,33 +269,74 @@ impl BatchNorm2d {
         Ok(())
     }
 
-    /// Training-mode forward with tensor ops (devices without the fused op), updating the running
-    /// statistics through [`Self::update_running`] so a [`MomentumOverride`] applies.
-    fn forward_recalibrate(&self, x: &Tensor) -> Result<Tensor> {
-        let c = x.dim(1)?;
-        let xf = x.to_dtype(DType::F32)?;
-        let per_channel = xf.transpose(0, 1)?.contiguous()?.reshape((c, ()))?; // (c, n)
-        let count = per_channel.dim(1)?;
-        let mean = per_channel.mean(1)?;
-        let var = per_channel.broadcast_sub(&mean.unsqueeze(1)?)?.sqr()?.mean(1)?;
-        let f64s = |t: &Tensor| -> Result<Vec<f64>> { Ok(t.to_dtype(DType::F64)?.to_vec1::<f64>()?) };
-        let (mean_v, var_v) = (f64s(&mean)?, f64s(&var)?);
-        let invstd = var_v.iter().map(|v| 1.0 / (v + self.cfg.eps).sqrt()).collect();
-        self.update_running(&Stats::new(mean_v, var_v, invstd, count))?;
-        let mut shape = vec![1usize; x.rank()];
+    /// The generic twin of the fused op, from candle ops with a kernel and a backward on every device:
+    /// batch statistics over every axis but the channel axis (the gradient flows through them), the
+    /// running statistics blended on the device (a [`MomentumOverride`] applies), or in evaluation the
+    /// running statistics; then `act`. Half-precision inputs are normalised in f32.
+    ///
+    /// # Shapes
+    /// `x: (b, c, ..)` -> same shape
+    pub fn forward_generic(&self, x: &Tensor, train: bool, act: Activation) -> Result<Tensor> {
+        let rank = x.rank();
+        let c = self.weight.dim(0)?;
+        if rank < 2 || x.dim(1)? != c {
+            return Err(Error::ShapeMismatch {
+                what: "batch norm input",
+                expected: format!("(b, {c}, ..)"),
+                got: format!("{:?}", x.dims()),
+            });
+        }
+        let dtype = match x.dtype() {
+            DType::F16 | DType::BF16 => DType::F32,
+            d => d,
+        };
+        let xf = x.to_dtype(dtype)?;
+        let mut shape = vec![1usize; rank];
         shape[1] = c;
-        let scale = (self.weight.to_dtype(DType::F32)? / (var + self.cfg.eps)?.sqrt()?)?;
-        let shift = (self.bias.to_dtype(DType::F32)? - (&mean * &scale)?)?;
-        let y = xf
-            .broadcast_mul(&scale.reshape(shape.as_slice())?)?
-            .broadcast_add(&shift.reshape(shape.as_slice())?)?;
-        Ok(y.to_dtype(x.dtype())?)
+        let gamma = self.weight.to_dtype(dtype)?.reshape(shape.as_slice())?;
+        let beta = self.bias.to_dtype(dtype)?.reshape(shape.as_slice())?;
+        let y = if train {
+            let axes: Vec<usize> = (0..rank).filter(|&d| d != 1).collect();
+            let count = x.elem_count() / c.max(1);
+            if count < 2 {
+                return Err(Error::InvalidArgument(format!(
+                    "batch norm: {count} value per channel in training, need at least 2"
+                )));
+            }
+            let mean = xf.mean_keepdim(axes.as_slice())?;
+            let centred = xf.broadcast_sub(&mean)?;
+            let var = centred.sqr()?.mean_keepdim(axes.as_slice())?; // biased
+            let unbias = count as f64 / (count as f64 - 1.0);
+            self.blend_running(
+                &mean.detach().flatten_all()?,
+                &(var.detach().flatten_all()? * unbias)?,
+            )?;
+            let inv_std = (var + self.cfg.eps)?.sqrt()?.recip()?;
+            centred
+                .broadcast_mul(&inv_std.broadcast_mul(&gamma)?)?
+                .broadcast_add(&beta)?
+        } else {
+            let rm = self
+                .running_mean
+                .as_tensor()
+                .to_dtype(dtype)?
+                .reshape(shape.as_slice())?;
+            let rv = self
+                .running_var
+                .as_tensor()
+                .to_dtype(dtype)?
+                .reshape(shape.as_slice())?;
+            let scale = (rv + self.cfg.eps)?.sqrt()?.recip()?.broadcast_mul(&gamma)?;
+            xf.broadcast_sub(&rm)?
+                .broadcast_mul(&scale)?
+                .broadcast_add(&beta)?
+        };
+        act.apply(y.to_dtype(x.dtype())?)
     }
 
-    /// `running = (1 - momentum) * running + momentum * batch`, with the unbiased batch variance
-    /// (`momentum` is the configured one unless a [`MomentumOverride`] is active on this thread).
+    /// `running = (1 - momentum) * running + momentum * batch` from the fused op's statistics, with
+    /// the unbiased batch variance.
     fn update_running(&self, st: &Stats) -> Result<()> {
-        let m = MomentumOverride::current().unwrap_or(self.cfg.momentum);
         let n = st.count as f64;
         let unbias = if n > 1.0 { n / (n - 1.0) } else { 1.0 };
         let dev = self.running_mean.device();
@@ -281,6 +350,14 @@ impl BatchNorm2d {
             st.var.len(),
             dev,
         )?;
+        self.blend_running(&mean, &var)
+    }
+
+    /// Blends the batch `mean` and unbiased `var` (`(c,)` tensors on the layer's device) into the running
+    /// statistics (`momentum` is the configured one unless a [`MomentumOverride`] is active on this
+    /// thread).
+    fn blend_running(&self, mean: &Tensor, var: &Tensor) -> Result<()> {
+        let m = MomentumOverride::current().unwrap_or(self.cfg.momentum);
         let dtype = self.running_mean.dtype();
         let rm = ((self.running_mean.as_tensor() * (1.0 - m))? + (mean.to_dtype(dtype)? * m)?)?;
         let rv = ((self.running_var.as_tensor() * (1.0 - m))? + (var.to_dtype(dtype)? * m)?)?;

@@ -30,19 +30,6 @@ pub(crate) struct Stats {
     gamma: Vec<f32>,
 }
 
-impl Stats {
-    /// Statistics computed elsewhere (the tensor-op path of `BatchNorm2d`).
-    pub(crate) fn new(mean: Vec<f64>, var: Vec<f64>, invstd: Vec<f64>, count: usize) -> Self {
-        Self {
-            mean,
-            var,
-            invstd,
-            count,
-            gamma: Vec::new(),
-        }
-    }
-}
-
 /// `(x: (b, c, s..), weight: (c,), bias: (c,)) -> (b, c, s..)`.
 #[derive(Debug, Clone)]
 pub(crate) struct BatchNormOp {

@@ -5,15 +5,17 @@
 //! remainders (e.g. stride 2 on a 4x11 map) fails in backward with a shape mismatch. [`Conv2d`]
 //! zero-pads the input on the bottom or right until both remainders agree: the extra zeros fall
 //! where the implicit padding already was, so the output is unchanged and the backward succeeds.
-//! On the CPU, [`Conv2d::forward`] goes further: the conv is `im2col` + one large GEMM per image
-//! with the bias fused in, and its own GEMM + `col2im` backward, instead of candle's tiled conv and
-//! direct-loop `conv_transpose2d` input gradient (see `conv_op.rs`).
+//! Where [`calico_ops::use_fused`] holds (CPU, `fused` mode), [`Conv2d::forward`] goes further: the
+//! conv is `im2col` + one large GEMM per image with the bias fused in, and its own GEMM + `col2im`
+//! backward, instead of candle's tiled conv and direct-loop `conv_transpose2d` input gradient (see
+//! `conv_op.rs`). Its generic twin ([`Conv2d::forward_candle`]: candle's `conv2d`, which has a kernel
+//! on every device, cuDNN with the `cudnn` feature, and a backward) runs everywhere else.
 
 use candle_core::{DType, Module, Tensor};
 use candle_nn::{Conv2dConfig, VarBuilder};
 
 use super::conv_op::{ConvGeom, conv2d_gemm};
-use super::{BatchNorm2d, BatchNormConfig};
+use super::{Activation, BatchNorm2d, BatchNormConfig};
 use crate::Result;
 
 /// A 2-D convolution (candle-nn's parameters and names) with the backward fix described above.
@@ -88,7 +90,7 @@ impl Conv2d {
     /// `x: (b, c_in, h, w)` -> `(b, c_out, (h + 2p - d(k-1) - 1)/s + 1, ..)`
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let cfg = self.inner.config();
-        let fast = x.device().is_cpu()
+        let fast = calico_ops::use_fused(x)
             && matches!(x.dtype(), DType::F32 | DType::F64)
             && cfg.dilation == 1
             && cfg.groups == 1;
@@ -104,22 +106,22 @@ impl Conv2d {
         self.forward_candle(x)
     }
 
-    /// `bn(conv(x))`, with the ReLU when `relu`: on the CPU one fused conv + batch-norm op (the
-    /// same results as [`Conv2d::forward`] then [`BatchNorm2d::forward_t`] / `forward_relu_t`, with
-    /// one full-size gradient accumulation less in backward; see `conv_bn_op.rs`).
+    /// `act(bn(conv(x)))`: where [`calico_ops::use_fused`] holds, one fused conv + batch-norm op (the
+    /// same results as [`Conv2d::forward`] then [`BatchNorm2d::forward_act_t`], with one full-size
+    /// gradient accumulation less in backward; see `conv_bn_op.rs`); elsewhere the two generic twins.
     ///
     /// # Shapes
     /// `x: (b, c_in, h, w)` -> `(b, c_out, h', w')`
-    pub fn forward_bn_t(&self, x: &Tensor, bn: &BatchNorm2d, relu: bool, train: bool) -> Result<Tensor> {
-        bn.forward_conv_t(self, x, train, relu)
+    pub fn forward_bn_t(&self, x: &Tensor, bn: &BatchNorm2d, act: Activation, train: bool) -> Result<Tensor> {
+        bn.forward_conv_t(self, x, train, act)
     }
 
-    /// The geometry of the fused CPU path, or `None` where `forward` takes candle's path (off the
-    /// CPU, dilated or grouped) or the conv has a bias (not part of the fused conv + BN op).
+    /// The geometry of the fused CPU path, or `None` where `forward` takes candle's path (the generic
+    /// mode, off the CPU, dilated or grouped) or the conv has a bias (not part of the fused conv + BN op).
     pub(crate) fn fused_geometry(&self, x: &Tensor) -> Option<ConvGeom> {
         let cfg = self.inner.config();
         let (_, _, kh, kw) = self.inner.weight().dims4().ok()?;
-        let fast = x.device().is_cpu()
+        let fast = calico_ops::use_fused(x)
             && x.rank() == 4
             && cfg.dilation == 1
             && cfg.groups == 1
@@ -132,7 +134,8 @@ impl Conv2d {
         })
     }
 
-    /// candle's conv2d path (with the parity fix); used off the CPU and for dilated/grouped convs.
+    /// The generic twin: candle's conv2d (with the parity fix); used in the generic mode, off the CPU
+    /// and for dilated/grouped convs.
     pub fn forward_candle(&self, x: &Tensor) -> Result<Tensor> {
         let cfg = self.inner.config();
         if cfg.stride > 1 {
@@ -177,6 +180,6 @@ impl ConvModule {
     /// # Shapes
     /// `x: (b, c_in, h, w)` -> `(b, c_out, h', w')`
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.conv.forward_bn_t(x, &self.bn, true, train)
+        self.conv.forward_bn_t(x, &self.bn, Activation::Relu, train)
     }
 }

@@ -1,5 +1,6 @@
 //! Transposed convolution whose kernel equals its stride (SECONDFPN's upsampling), as one CPU
-//! custom op with its own backward.
+//! custom op with its own backward where [`calico_ops::use_fused`] holds, and its generic twin
+//! (matmul + pixel shuffle, `conv_transpose_k_eq_s_composed`) everywhere else.
 //!
 //! candle's CPU `conv_transpose2d` is a direct loop (spec notes §1.3); with kernel = stride every
 //! output pixel receives exactly one input pixel, so the op is one GEMM `Y = Wᵀ·X` per image followed
@@ -21,24 +22,24 @@ use crate::Result;
 /// - `x`: `(b, c_in, h, w)`, `weight`: `(c_in, c_out, s, s)` (PyTorch layout)
 /// - output: `(b, c_out, h·s, w·s)`
 pub(crate) fn conv_transpose_k_eq_s(x: &Tensor, weight: &Tensor, s: usize) -> Result<Tensor> {
-    let fused = s > 1 && x.device().is_cpu() && x.dtype() == DType::F32 && weight.dtype() == DType::F32;
+    let fused = s > 1 && calico_ops::use_fused(x) && x.dtype() == DType::F32 && weight.dtype() == DType::F32;
     if !fused {
         return conv_transpose_k_eq_s_composed(x, weight, s);
     }
     let (_, c_in, _, _) = x.dims4()?;
     let (wc_in, _, ks, ks2) = weight.dims4()?;
     if (wc_in, ks, ks2) != (c_in, s, s) {
-        return Err(crate::Error::InvalidArgument(format!(
-            "transposed conv: input {:?}, weight {:?}, stride {s}",
-            x.dims(),
-            weight.dims()
-        )));
+        return Err(crate::Error::shape(
+            "transposed conv weight",
+            (c_in, "c_out", s, s),
+            weight.dims(),
+        ));
     }
     Ok(x.contiguous()?.apply_op2(&weight.contiguous()?, DeconvOp { s })?)
 }
 
-/// [`conv_transpose_k_eq_s`] composed from candle ops (matmul + pixel shuffle by permute): the path
-/// for stride 1, off the CPU, and the tests' reference.
+/// [`conv_transpose_k_eq_s`] composed from candle ops (matmul + pixel shuffle by permute), the
+/// generic twin: the path for stride 1, in the generic mode and off the CPU.
 pub(crate) fn conv_transpose_k_eq_s_composed(x: &Tensor, weight: &Tensor, s: usize) -> Result<Tensor> {
     let (b, c_in, h, w) = x.dims4()?;
     let c_out = weight.dim(1)?;
@@ -294,6 +295,23 @@ mod tests {
             assert!(max_rel(&fused.1, &composed.1) < 1e-5, "s={s}: dx");
             assert!(max_rel(&fused.2, &composed.2) < 1e-5, "s={s}: dw");
             assert!(fused.1.iter().all(|v| v.is_finite()) && fused.2.iter().any(|v| *v != 0.0));
+        }
+    }
+
+    #[test]
+    fn the_generic_mode_takes_the_twin_and_trains_the_same() {
+        use calico_ops::testing::compare_modes;
+        for s in [2, 4] {
+            let x = Var::from_tensor(&seeded(&[2, 6, 3, 5], 7)).unwrap();
+            let wt = Var::from_tensor(&seeded(&[6, 4, s, s], 8)).unwrap();
+            let gy = seeded(&[2, 4, 3 * s, 5 * s], 9);
+            let vars = vec![("x".to_string(), x.clone()), ("w".to_string(), wt.clone())];
+            let cmp = compare_modes(&vars, || {
+                (conv_transpose_k_eq_s(x.as_tensor(), wt.as_tensor(), s).unwrap() * &gy)?.sum_all()
+            })
+            .unwrap();
+            cmp.check(1e-4).unwrap();
+            assert!(cmp.without_gradient().is_empty());
         }
     }
 

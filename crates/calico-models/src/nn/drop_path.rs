@@ -49,10 +49,9 @@ impl DropPath {
         let b = x.dim(0)?;
         let keep = 1.0 - self.prob;
         let mask: Vec<f32> = {
-            let mut rng = self
-                .rng
-                .lock()
-                .map_err(|_| Error::InvalidArgument("drop path rng poisoned".into()))?;
+            let mut rng = self.rng.lock().map_err(|_| Error::Poisoned {
+                what: "drop path rng",
+            })?;
             (0..b)
                 .map(|_| {
                     if rng.random::<f64>() < keep {

@@ -16,7 +16,7 @@ pub fn vars_without_gradient(varmap: &VarMap, grads: &GradStore) -> Result<Vec<S
     let data = varmap
         .data()
         .lock()
-        .map_err(|_| crate::Error::InvalidArgument("var map lock poisoned".into()))?;
+        .map_err(|_| crate::Error::Poisoned { what: "var map" })?;
     let mut missing = Vec::new();
     for (name, var) in data.iter() {
         if is_running_stat(name) {

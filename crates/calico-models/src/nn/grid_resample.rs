@@ -104,20 +104,21 @@ impl GridResample {
         })
     }
 
-    /// Resamples `x`: the fused op on the CPU (f32), [`Self::forward_composed`] elsewhere.
+    /// Resamples `x`: the fused op where [`calico_ops::use_fused`] holds (f32), its generic twin
+    /// [`Self::forward_composed`] elsewhere.
     ///
     /// # Shapes
     /// - `x`: `(b, c, nx_in, ny_in)`; output `(b, c, nx_out, ny_out)`
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (b, c, nx, ny) = x.dims4()?;
         if (nx, ny) != self.input {
-            return Err(Error::InvalidArgument(format!(
-                "grid resample: input {:?}, expected spatial {:?}",
+            return Err(Error::shape(
+                "grid resample input",
+                ("b", "c", self.input.0, self.input.1),
                 x.dims(),
-                self.input
-            )));
+            ));
         }
-        if !(x.device().is_cpu() && x.dtype() == DType::F32) {
+        if !(calico_ops::use_fused(x) && x.dtype() == DType::F32) {
             return self.forward_composed(x);
         }
         let op = ResampleOp(self.taps.clone());
@@ -126,8 +127,8 @@ impl GridResample {
             .reshape((b, c, self.out.0, self.out.1))?)
     }
 
-    /// The same resampling composed from candle ops (`index_select` + multiply + add): the
-    /// reference of the fused op, and the path off the CPU.
+    /// The generic twin: the same resampling composed from candle ops (`index_select` + multiply +
+    /// add, each with a kernel and a backward on every device).
     pub fn forward_composed(&self, x: &Tensor) -> Result<Tensor> {
         let (b, c, nx, ny) = x.dims4()?;
         let flat = x.reshape((b, c, nx * ny))?;

@@ -2,7 +2,8 @@
 //!
 //! candle-nn's `LayerNorm` takes a fused fast path (`apply_op3_no_bwd`) for contiguous inputs, so
 //! neither its input nor its weight gets a gradient. This one is a custom op with its own backward
-//! on the CPU (f32) and `mean`/`sqr`/`sqrt` elsewhere.
+//! where [`calico_ops::use_fused`] holds (f32) and, everywhere else, its generic twin from
+//! `mean`/`sqr`/`sqrt` and broadcast arithmetic ([`LayerNorm::forward_composed`]).
 
 use candle_core::{D, DType, Tensor};
 use candle_nn::VarBuilder;
@@ -31,14 +32,14 @@ impl LayerNorm {
     /// # Shapes
     /// `x: (.., dim)` -> `(.., dim)`
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if x.device().is_cpu() && x.dtype() == DType::F32 && self.weight.dtype() == DType::F32 {
+        if calico_ops::use_fused(x) && x.dtype() == DType::F32 && self.weight.dtype() == DType::F32 {
             let op = LayerNormLastDim { eps: self.eps as f32 };
             return Ok(x.contiguous()?.apply_op3(&self.weight, &self.bias, op)?);
         }
         self.forward_composed(x)
     }
 
-    /// The composed version (any device and dtype).
+    /// The generic twin (any device and dtype).
     pub fn forward_composed(&self, x: &Tensor) -> Result<Tensor> {
         let mean = x.mean_keepdim(D::Minus1)?;
         let centred = x.broadcast_sub(&mean)?;

@@ -1,10 +1,12 @@
 //! Padded 2-D max pooling with a backward pass (the ResNet stem's 3x3, stride 2, pad 1).
 //!
 //! candle's `max_pool2d_with_stride` has no padding argument and no backward when kernel != stride.
-//! On the CPU this is a custom op: the forward scans each window, and the backward re-scans the
-//! saved input and routes each output gradient to the window's *first* maximum (PyTorch's rule).
-//! On other devices it falls back to a max over the `kernel²` shifted, strided views of the padded
-//! input (slower, and ties share the gradient).
+//! Where [`calico_ops::use_fused`] holds this is a custom op: the forward scans each window, and the
+//! backward re-scans the saved input and routes each output gradient to the window's *first* maximum
+//! (PyTorch's rule). Everywhere else the generic twin runs: the `kernel²` shifted, strided views of the
+//! padded input stacked on a new axis, the index of each window's first maximum found without a
+//! gradient (`max`, `eq`, `min` of the masked view index), and that view element picked by `gather`,
+//! whose backward routes the gradient to the same element as the fused op, ties included.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Shape, Tensor, WithDType};
 use rayon::prelude::*;
@@ -191,37 +193,33 @@ pub fn max_pool2d(x: &Tensor, kernel: usize, stride: usize, padding: usize) -> R
         stride,
         padding,
     };
-    if x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) {
+    if calico_ops::use_fused(x) && matches!(x.dtype(), DType::F32 | DType::F64) {
         return Ok(x.contiguous()?.apply_op1(MaxPoolFwd(window))?);
     }
-    max_pool2d_composed(x, window)
+    max_pool2d_generic(x, window)
 }
 
-/// Device-agnostic fallback: max over the shifted, strided views of the padded input.
-fn max_pool2d_composed(x: &Tensor, win: Window) -> Result<Tensor> {
+/// The generic twin: the max of the `kernel²` shifted, strided views of the padded input, the gradient
+/// routed to the first maximum of each window (the fused op's rule) through `gather`.
+fn max_pool2d_generic(x: &Tensor, win: Window) -> Result<Tensor> {
     let (b, c, h, w) = x.dims4()?;
     let (oh, ow) = (win.out_len(h), win.out_len(w));
-    // Pad so that every shifted view `[k + s*i]` for i < out_len fits, using a large negative value.
+    // Pad so that every shifted view `[k + s*i]` for i < out_len fits; the padding holds a large negative
+    // value (added as a constant, so the padded tensor stays differentiable through `pad_with_zeros`).
     let (hp, wp) = (
         (oh + 1) * win.stride + win.kernel,
         (ow + 1) * win.stride + win.kernel,
     );
-    let neg = (x.ones_like()? * -1e30)?;
-    let neg_full = neg
-        .narrow(2, 0, 1)?
-        .narrow(3, 0, 1)?
-        .broadcast_as((b, c, hp, wp))?
-        .contiguous()?;
-    let padded = neg_full.slice_assign(
-        &[
-            0..b,
-            0..c,
-            win.padding..win.padding + h,
-            win.padding..win.padding + w,
-        ],
-        x,
-    )?;
-    let mut out: Option<Tensor> = None;
+    let padded = x
+        .pad_with_zeros(2, win.padding, hp - h - win.padding)?
+        .pad_with_zeros(3, win.padding, wp - w - win.padding)?;
+    let mut outside = vec![-1e30f32; hp * wp];
+    for y in win.padding..win.padding + h {
+        outside[y * wp + win.padding..y * wp + win.padding + w].fill(0.0);
+    }
+    let outside = Tensor::from_vec(outside, (1, 1, hp, wp), x.device())?.to_dtype(x.dtype())?;
+    let padded = padded.broadcast_add(&outside)?;
+    let mut views = Vec::with_capacity(win.kernel * win.kernel);
     for ky in 0..win.kernel {
         for kx in 0..win.kernel {
             let rows = padded
@@ -231,14 +229,29 @@ fn max_pool2d_composed(x: &Tensor, win: Window) -> Result<Tensor> {
             let view = rows
                 .narrow(3, kx, ow * win.stride)?
                 .reshape((b, c, oh, ow, win.stride))?;
-            let view = view.narrow(4, 0, 1)?.squeeze(4)?;
-            out = Some(match out {
-                None => view,
-                Some(m) => m.maximum(&view)?,
-            });
+            views.push(view.narrow(4, 0, 1)?.squeeze(4)?);
         }
     }
-    out.ok_or_else(|| Error::InvalidArgument("max_pool2d: empty kernel".into()))
+    // `gather` needs contiguous operands (a `stack` of strided views is not).
+    let stacked = Tensor::stack(&views, 2)?.contiguous()?; // (b, c, k², oh, ow)
+    let first = first_max_index(&stacked, 2)?.contiguous()?; // (b, c, 1, oh, ow)
+    Ok(stacked.gather(&first, 2)?.squeeze(2)?)
+}
+
+/// The index along `dim` of the first maximum of every slice of `x` (u32, `dim` kept with size 1),
+/// computed without a gradient from device ops only: `min` over the slice of `index + n·[x != max]`.
+pub(crate) fn first_max_index(x: &Tensor, dim: usize) -> Result<Tensor> {
+    let x = x.detach();
+    let n = x.dim(dim)?;
+    let max = x.max_keepdim(dim)?;
+    let miss = x.broadcast_ne(&max)?.to_dtype(DType::F32)?; // 1 where not a maximum
+    let mut shape = vec![1usize; x.rank()];
+    shape[dim] = n;
+    let index = Tensor::arange(0u32, n as u32, x.device())?
+        .to_dtype(DType::F32)?
+        .reshape(shape.as_slice())?;
+    let key = (miss * n as f64)?.broadcast_add(&index)?;
+    Ok(key.min_keepdim(dim)?.to_dtype(DType::U32)?)
 }
 
 #[cfg(test)]
@@ -247,10 +260,10 @@ mod tests {
     use candle_core::Device;
 
     #[test]
-    fn composed_and_custom_agree() {
+    fn generic_and_custom_agree() {
         let x = Tensor::randn(0f32, 1.0, (2, 3, 9, 7), &Device::Cpu).unwrap();
         let a = max_pool2d(&x, 3, 2, 1).unwrap();
-        let b = max_pool2d_composed(
+        let b = max_pool2d_generic(
             &x,
             Window {
                 kernel: 3,

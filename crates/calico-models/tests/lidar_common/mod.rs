@@ -2,11 +2,13 @@
 //! a synthetic LiDAR frame (ground plane + box-shaped point clusters).
 #![allow(dead_code, missing_docs)]
 
-use calico_geometry::Box3d;
+use calico_geometry::camera::{ImageAugmentation, PinholeCamera};
+use calico_geometry::{BevAugmentation, Box3d};
+use calico_models::camera::{CameraGeometry, CameraView, SampleGeometry};
 use calico_models::heads::GtBox;
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
-use nalgebra::Point3;
+use nalgebra::{Isometry3, Matrix3, Point3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -115,4 +117,43 @@ pub fn synthetic_frame(seed: u64, half_range_m: f32) -> (Vec<[f32; 5]>, Vec<GtBo
         gts.push(GtBox { bbox: b, label });
     }
     (points, gts)
+}
+
+/// `b` samples of `n` (≤ 2) cameras looking forward and backward from 1.5 m, with nuScenes intrinsics
+/// resized to `w` pixels wide and cropped to `h` rows.
+pub fn rig_geometry(b: usize, n: usize, h: usize, w: usize) -> CameraGeometry {
+    let resize = w as f64 / 1600.0;
+    let rh = (900.0 * resize) as i32;
+    let aug = ImageAugmentation {
+        resize,
+        resize_dims_wh_px: [w as u32, rh as u32],
+        crop_px: [0, rh - h as i32, w as i32, rh],
+        flip: false,
+        rotate_deg: 0.0,
+    };
+    let samples = (0..b)
+        .map(|_| {
+            let views = [0.0f64, std::f64::consts::PI]
+                .iter()
+                .take(n)
+                .map(|&yaw| {
+                    let (s, c) = yaw.sin_cos();
+                    let r = Matrix3::from_columns(&[
+                        Vector3::new(c, s, 0.0),
+                        Vector3::new(0.0, 0.0, -1.0),
+                        Vector3::new(-s, c, 0.0),
+                    ]);
+                    let iso = Isometry3::from_parts(
+                        Translation3::new(0.0, 0.5, 1.5),
+                        UnitQuaternion::from_matrix(&r),
+                    );
+                    let k = [[1260.0, 0.0, 800.0], [0.0, 1260.0, 450.0], [0.0, 0.0, 1.0]];
+                    let cam = PinholeCamera::from_rows(k, 1600, 900, iso.inverse()).unwrap();
+                    CameraView::new(&cam, &aug)
+                })
+                .collect();
+            SampleGeometry::new(views, &BevAugmentation::identity())
+        })
+        .collect();
+    CameraGeometry { samples }
 }
