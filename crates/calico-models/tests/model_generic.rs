@@ -65,8 +65,10 @@ fn assert_step_agrees(vm: &VarMap, step: impl Fn() -> calico_models::Result<Tens
 }
 
 #[test]
-#[ignore = "open: the CenterPoint `reg` branch's first conv and BN differ by ~2e-2 (relative) between the modes while \
-            a 1e-5 weight perturbation moves them by ~1e-4 only; under investigation, see the issue 25 notes"]
+#[ignore = "open (issue 25): the loss agrees to 5e-6, but one element of \
+            `heads.object.task_heads.0.reg.0.bn.bias` differs (channel 2: 0.02955 fused, 0.02805 generic; the other \
+            31 channels agree to 1e-7, so a single discrete flip), and LiDAR backbone gradients differ by up to \
+            6.6e-2 against a rounding floor of 5e-3 (not yet examined); a seeded 1e-6 perturbation misses both"]
 fn tiny_fusion_step_with_centerpoint_and_map_heads() {
     let mut cfg = BevFusionConfig::tiny(2);
     let c = cfg.decoder.as_ref().unwrap().neck.total_out_channels();
