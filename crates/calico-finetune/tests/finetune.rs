@@ -453,3 +453,41 @@ fn the_fine_tune_network_starts_with_the_fuser_its_config_names() {
         }
     }
 }
+
+/// One fine-tune step (fusion detection: camera + LiDAR encoders, fuser, decoder, CenterPoint) run fused and
+/// generic (`calico_ops::OpsMode`): the loss agrees to 1e-4 and every gradient to 1e-4 or its rounding floor.
+#[test]
+fn one_fusion_step_is_the_same_fused_and_generic() {
+    let cfg = small(Task::Detection, Modality::Fusion);
+    let data = FinetuneData::open(&cfg).unwrap();
+    let batch = build_batch(&data, &cfg, 0).unwrap();
+    let net = Network::new(&cfg).unwrap();
+    let vars: Vec<(String, candle_core::Var)> = {
+        let d = net.varmap.data().lock().unwrap();
+        let mut v: Vec<_> = d
+            .iter()
+            .filter(|(n, _)| !calico_models::nn::is_running_stat(n))
+            .map(|(n, v)| (n.clone(), v.clone()))
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    };
+    let step = || {
+        let out = net.forward(&batch.input, true)?;
+        let targets = calico_models::model::BevFusionTargets {
+            boxes: Some(batch.boxes.as_slice()),
+            map: None,
+        };
+        Ok::<_, Error>(net.model.loss(&out, &targets)?.total)
+    };
+    let cmp = calico_ops::testing::compare_modes(&vars, step).unwrap();
+    // Each gradient to 1e-4, or to 4x the spread the fused path itself shows under an eight-rounding (1e-6)
+    // weight perturbation (the step's max-pools, segment maxes and ReLUs flip under rounding).
+    let floor = calico_ops::testing::rounding_floor(&vars, &cmp.fused, 1e-6, &[1, 2], step).unwrap();
+    if let Err(e) = cmp.check_with_floor(1e-4, &floor, 4.0) {
+        panic!("{e}");
+    }
+    assert!(cmp.fused.loss.is_finite() && cmp.fused.loss > 0.0);
+    let missing = cmp.without_gradient();
+    assert!(missing.is_empty(), "no gradient for {missing:?}");
+}

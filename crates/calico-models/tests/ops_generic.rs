@@ -18,6 +18,9 @@ mod nn_common;
 
 use nn_common::seeded_as as seeded;
 
+/// A scalar loss of the logits.
+type LossFn<'a> = Box<dyn Fn(&Tensor) -> Tensor + 'a>;
+
 const F32_TOL: f64 = 1e-4;
 const F64_TOL: f64 = 1e-10;
 
@@ -226,13 +229,14 @@ fn segment_max_routes_ties_like_the_fused_op() {
     // The generic twin also runs on f64 (the fused kernel is f32 only) and matches a plain loop.
     let x64 = seeded(&[40, 5], 9, DType::F64);
     let y = with_ops_mode(OpsMode::Generic, || segment_max(&x64, &offsets)).unwrap();
-    let v = x64.to_vec2::<f64>().unwrap();
-    for (s, w) in offsets.windows(2).enumerate() {
-        for c in 0..5 {
-            let m = (w[0]..w[1]).map(|r| v[r][c]).fold(f64::MIN, f64::max);
-            assert_eq!(y.to_vec2::<f64>().unwrap()[s][c], m);
+    let (v, y) = (x64.to_vec2::<f64>().unwrap(), y.to_vec2::<f64>().unwrap());
+    for (w, got) in offsets.windows(2).zip(&y) {
+        for (c, &g) in got.iter().enumerate() {
+            let m = v[w[0]..w[1]].iter().map(|row| row[c]).fold(f64::MIN, f64::max);
+            assert_eq!(g, m);
         }
     }
+    assert_eq!(y.len(), offsets.len() - 1);
 }
 
 #[test]
@@ -257,7 +261,7 @@ fn grid_resample_focal_losses_softmax_layer_norm() {
         .maximum(&soft.ge(0.9).unwrap().to_dtype(DType::F32).unwrap())
         .unwrap(); // some peaks = 1
     let class_w = Tensor::new(&[1.0f32, 0.5, 2.0, 0.25], &Device::Cpu).unwrap();
-    let losses: [(&str, Box<dyn Fn(&Tensor) -> Tensor>); 4] = [
+    let losses: [(&str, LossFn); 4] = [
         (
             "gaussian focal",
             Box::new(|x| gaussian_focal_loss_sum(x, &heat).unwrap()),

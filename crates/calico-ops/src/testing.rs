@@ -90,6 +90,11 @@ pub fn max_rel_err(a: &[f64], b: &[f64]) -> f64 {
     }
 }
 
+/// Whether `e` is above `bound` or not a number.
+fn exceeds(e: f64, bound: f64) -> bool {
+    e.is_nan() || e > bound
+}
+
 /// [`max_rel_err`] of two optional gradients: infinite when only one exists, 0 when neither does.
 fn grad_rel_err(a: &Option<Vec<f64>>, b: &Option<Vec<f64>>) -> f64 {
     match (a, b) {
@@ -129,7 +134,7 @@ impl ModeComparison {
     /// `Ok` when the loss and every gradient agree to `tol` (relative); else a message naming the worst one.
     pub fn check(&self, tol: f64) -> Result<(), String> {
         let le = self.loss_rel_err();
-        if !(le <= tol) {
+        if exceeds(le, tol) {
             return Err(format!(
                 "loss: fused {} vs generic {} (relative error {le:e} > {tol:e})",
                 self.fused.loss, self.generic.loss
@@ -139,11 +144,11 @@ impl ModeComparison {
             .grad_rel_errs()
             .into_iter()
             .fold(None::<(String, f64)>, |w, (n, e)| match w {
-                Some((_, we)) if !(e > we) => w,
+                Some((_, we)) if !exceeds(e, we) => w,
                 _ => Some((n, e)),
             });
         match worst {
-            Some((n, e)) if !(e <= tol) => Err(format!(
+            Some((n, e)) if exceeds(e, tol) => Err(format!(
                 "gradient of {n}: relative error {e:e} > {tol:e} ({} variables compared)",
                 self.names.len()
             )),
@@ -157,7 +162,7 @@ impl ModeComparison {
     /// `floor` from [`rounding_floor`] in the order of the variables; else a message naming the worst excess.
     pub fn check_with_floor(&self, tol: f64, floor: &[f64], factor: f64) -> Result<(), String> {
         let le = self.loss_rel_err();
-        if !(le <= tol) {
+        if exceeds(le, tol) {
             return Err(format!(
                 "loss: fused {} vs generic {} (relative error {le:e} > {tol:e})",
                 self.fused.loss, self.generic.loss
@@ -174,7 +179,7 @@ impl ModeComparison {
         for ((n, e), f) in self.grad_rel_errs().into_iter().zip(floor) {
             let bound = tol.max(factor * f);
             let excess = e / bound;
-            if !(excess <= 1.0) && worst.as_ref().is_none_or(|w| !(w.1 / w.2 >= excess)) {
+            if exceeds(excess, 1.0) && worst.as_ref().is_none_or(|w| exceeds(excess, w.1 / w.2)) {
                 worst = Some((n, e, bound));
             }
         }

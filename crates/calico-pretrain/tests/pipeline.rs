@@ -134,6 +134,51 @@ fn every_baseline_stage_takes_two_steps() {
     }
 }
 
+/// The losses of every step of a stage's `metrics.jsonl`.
+fn stage_losses(dir: &Path) -> Vec<f64> {
+    calico_train::MetricsLog::read_all(&dir.join("metrics.jsonl"))
+        .unwrap()
+        .iter()
+        .map(|l| l["loss"].as_f64().unwrap())
+        .collect()
+}
+
+/// Eight steps of both stages of the default method, run with the fused CPU kernels and with their generic
+/// twins (what a GPU runs): the same loss at every step, to 1e-3.
+#[test]
+fn eight_default_steps_give_the_same_losses_fused_and_generic() {
+    let cfg = config(Method::Calico)
+        .with_overrides(&[
+            "prc.epochs=4",
+            "rad.epochs=4",
+            "prc.max_steps=8",
+            "rad.max_steps=8",
+            "prc.checkpoint_every_steps=8",
+            "rad.checkpoint_every_steps=8",
+        ])
+        .unwrap();
+    let run = |mode: calico_ops::OpsMode| {
+        let (t, dir) = run_dir(mode.name());
+        let s = calico_ops::with_ops_mode(mode, || {
+            calico_pretrain::run(&cfg, &dir, &RunOptions::default(), &mut Silent).unwrap()
+        });
+        let losses: Vec<Vec<f64>> = s.stages.iter().map(|st| stage_losses(&st.dir)).collect();
+        drop(t);
+        losses
+    };
+    let (fused, generic) = (run(calico_ops::OpsMode::Fused), run(calico_ops::OpsMode::Generic));
+    assert_eq!(fused.len(), 2);
+    for (stage, (f, g)) in fused.iter().zip(&generic).enumerate() {
+        assert_eq!((f.len(), g.len()), (8, 8), "stage {stage}");
+        for (step, (a, b)) in f.iter().zip(g).enumerate() {
+            assert!(
+                a.is_finite() && (a - b).abs() <= 1e-3 * a.abs().max(1.0),
+                "stage {stage} step {step}: {a} vs {b}"
+            );
+        }
+    }
+}
+
 #[test]
 fn stop_after_k_steps_and_resume_gives_the_weights_of_2k_steps() {
     let cfg = PretrainConfig {
