@@ -5,6 +5,8 @@
 //! CenterPoint and map heads) and LiDAR-only with TransFusion (attention: softmax, layer norm).
 
 mod lidar_common;
+#[allow(dead_code)]
+mod nn_common;
 
 use calico_models::config::{BevFusionConfig, DetectionHead, DetectionHeadKind};
 use calico_models::model::{BevFusion, BevFusionInput, BevFusionTargets, seeded_var_builder};
@@ -14,20 +16,10 @@ use calico_ops::testing::{compare_modes, rounding_floor};
 const PERTURBATION: f64 = 1e-6;
 /// How far beyond its rounding floor a gradient may differ.
 const FLOOR_FACTOR: f64 = 4.0;
-use candle_core::{DType, Tensor, Var};
+use candle_core::{DType, Tensor};
 use candle_nn::VarMap;
 use lidar_common::{cpu, randn_seeded, rig_geometry, synthetic_frame, tiny_lidar_small};
-
-fn trainable(vm: &VarMap) -> Vec<(String, Var)> {
-    let data = vm.data().lock().unwrap();
-    let mut v: Vec<(String, Var)> = data
-        .iter()
-        .filter(|(n, _)| !calico_models::nn::is_running_stat(n))
-        .map(|(n, v)| (n.clone(), v.clone()))
-        .collect();
-    v.sort_by(|a, b| a.0.cmp(&b.0));
-    v
-}
+use nn_common::trainable;
 
 /// Compares the step's loss and gradients both ways; every variable must get a gradient in both. The loss must
 /// agree to 1e-4; each gradient to 1e-4 or, where a rounding-level change of the weights already moves the

@@ -16,7 +16,7 @@ use candle_nn::{Conv2dConfig, VarBuilder, VarMap};
 
 mod nn_common;
 
-use nn_common::seeded_as as seeded;
+use nn_common::{seeded_as as seeded, trainable};
 
 /// A scalar loss of the logits.
 type LossFn<'a> = Box<dyn Fn(&Tensor) -> Tensor + 'a>;
@@ -30,18 +30,6 @@ fn tol(dtype: DType) -> f64 {
 
 fn var(shape: &[usize], seed: u64, dtype: DType) -> Var {
     Var::from_tensor(&seeded(shape, seed, dtype)).unwrap()
-}
-
-/// The trainable variables of `vm` (not the batch-norm running statistics), by name.
-fn trainable(vm: &VarMap) -> Vec<(String, Var)> {
-    let data = vm.data().lock().unwrap();
-    let mut v: Vec<(String, Var)> = data
-        .iter()
-        .filter(|(n, _)| !calico_models::nn::is_running_stat(n))
-        .map(|(n, v)| (n.clone(), v.clone()))
-        .collect();
-    v.sort_by(|a, b| a.0.cmp(&b.0));
-    v
 }
 
 /// `Σ y ⊙ r` with a seeded `r` of `y`'s shape.
