@@ -7,7 +7,7 @@ use super::rowwise::SoftmaxLastDim;
 use crate::Result;
 
 /// Numerically stable softmax over `dim`: a fused custom op with backward for the last dimension of
-/// f32 tensors where [`calico_ops::use_fused`] holds, else the generic twin [`softmax_composed`].
+/// f32 tensors where [`calico_ops::use_fused`] holds, else the generic twin (`softmax_composed`).
 ///
 /// # Shapes
 /// `x: any` -> same shape, each slice along `dim` sums to 1.
