@@ -9,6 +9,10 @@
 //! - [`use_fused`]: whether an op on a tensor takes its fused CPU kernel (the mode is `Fused` and the tensor
 //!   lives on the CPU); every other case takes the generic path.
 //! - [`OpsMode::from_env`]: parses `CALICO_OPS` and reports a bad value, so a program can refuse it up front.
+//! - `testing` (cargo feature `testing`, for dev-dependencies): `testing::compare_modes` runs a computation
+//!   in both modes and compares its loss and the gradient of every variable.
+//! - Cargo features `cuda`, `cudnn`, `nccl`: candle's backends, passed on by the model, loss and training crates
+//!   up to xtask.
 //!
 //! A key design decision: a GPU runs exactly the path that `CALICO_OPS=generic` runs on the CPU. So the
 //! generic twin of every fused op is tested against it on the CPU (losses and every gradient), and a CUDA
@@ -35,6 +39,12 @@ use std::str::FromStr;
 use std::sync::OnceLock;
 
 use candle_core::Tensor;
+
+mod error;
+#[cfg(feature = "testing")]
+pub mod testing;
+
+pub use error::{Error, Result};
 
 /// The environment variable that sets the process-wide [`OpsMode`].
 pub const OPS_ENV: &str = "CALICO_OPS";
