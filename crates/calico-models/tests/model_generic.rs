@@ -74,7 +74,7 @@ fn tiny_fusion_step_with_centerpoint_and_map_heads() {
     let batch = [pts.as_slice()];
     let gt = [gts];
     let input = BevFusionInput {
-        points: Some(&batch),
+        points: Some(calico_models::lidar::LidarPoints::as_given(&batch)),
         images: Some(&images),
         camera_geometry: Some(&geom),
     };
@@ -103,7 +103,7 @@ fn tiny_lidar_step_with_transfusion() {
     let batch = [pts.as_slice(), pts2.as_slice()];
     let gt = [gts, gts2];
     let input = BevFusionInput {
-        points: Some(&batch),
+        points: Some(calico_models::lidar::LidarPoints::as_given(&batch)),
         images: None,
         camera_geometry: None,
     };

@@ -30,10 +30,6 @@
 #![deny(missing_docs)]
 #![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
 
-mod error;
-
-pub use error::{Error, Result};
-
 use std::cell::Cell;
 use std::str::FromStr;
 use std::sync::OnceLock;

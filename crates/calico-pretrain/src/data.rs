@@ -23,6 +23,24 @@ use crate::error::{Error, Result};
 use crate::regions::{PoolReport, RegionCache, kept_ids};
 use calico_images::{ImageBatch, SampleImages, augment_images};
 
+/// The region ids [`PretrainData::keyframe`] gives the points.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RegionIds {
+    /// The pooled ids of the region cache.
+    Pooled,
+    /// -1 for every point (methods that use no regions).
+    SemanticLess,
+}
+
+/// Whether [`PretrainData::keyframe`] loads the camera images.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CameraImages {
+    /// Load and decode them.
+    Load,
+    /// Leave them out.
+    Skip,
+}
+
 /// One keyframe as the pre-training needs it.
 #[derive(Debug, Clone)]
 pub struct Keyframe {
@@ -107,16 +125,17 @@ impl PretrainData {
         self.cache.ensure(&self.dataset, &self.samples)
     }
 
-    /// Loads keyframe `index` (0-based among the run's keyframes); `with_regions` reads the pooled ids
-    /// (computing them if absent), otherwise every point gets -1.
-    pub fn keyframe(&self, index: usize, with_regions: bool, with_images: bool) -> Result<Keyframe> {
+    /// Loads keyframe `index` (0-based among the run's keyframes); [`RegionIds::Pooled`] reads the pooled ids
+    /// (computing them if absent), [`RegionIds::SemanticLess`] gives every point -1.
+    pub fn keyframe(&self, index: usize, regions: RegionIds, images: CameraImages) -> Result<Keyframe> {
+        let with_regions = regions == RegionIds::Pooled;
         let sample = *self.samples.get(index).ok_or_else(|| {
             Error::InvalidArgument(format!("keyframe {index} of {} requested", self.samples.len()))
         })?;
         let options = LoadOptions {
             sweeps: self.sweeps,
             min_distance_m: self.min_distance_m,
-            load_images: with_images,
+            load_images: images == CameraImages::Load,
         };
         let (s, stored) = if with_regions {
             let (s, stored) = self.dataset.sample_and_stored(sample, &options)?;
@@ -262,7 +281,15 @@ fn build_scene(
     seed: u64,
 ) -> Result<(SceneItem, Option<SampleImages>)> {
     let region_free = matches!(stage, Stage::PointContrast | Stage::PlrcGrid);
-    let kf = data.keyframe(index, !region_free, stage.needs_images())?;
+    let regions = match region_free {
+        true => RegionIds::SemanticLess,
+        false => RegionIds::Pooled,
+    };
+    let images = match stage.needs_images() {
+        true => CameraImages::Load,
+        false => CameraImages::Skip,
+    };
+    let kf = data.keyframe(index, regions, images)?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     // Region-free baselines sample uniformly over the keyframe points (no pooling information).
     let sampled = if region_free {

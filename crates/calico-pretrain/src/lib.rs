@@ -66,7 +66,8 @@ mod train;
 pub use calico_train::{DeviceSpec, Existing, Observer, PhaseOutcome, Preset, RunConfig, RunOptions, Silent};
 pub use config::{DataConfig, HeadConfig, Method, PretrainConfig, Stage, StageConfig};
 pub use data::{
-    Batch, Keyframe, PretrainData, SceneItem, View, batch_rng, build_batch, epoch_order, steps_per_epoch,
+    Batch, CameraImages, Keyframe, PretrainData, RegionIds, SceneItem, View, batch_rng, build_batch,
+    epoch_order, steps_per_epoch,
 };
 pub use error::{Error, Result};
 pub use pipeline::{RunSummary, resume, run};

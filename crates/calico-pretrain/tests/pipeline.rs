@@ -393,7 +393,13 @@ fn lss_geometry_undoes_the_image_augmentation_and_applies_t3() {
     let data = PretrainData::open(&cfg).unwrap();
     let batch = build_batch(&data, &cfg, Stage::Rad, 0).unwrap();
     let first = calico_pretrain::epoch_order(cfg.seed, Stage::Rad, 0, data.len())[0];
-    let kf = data.keyframe(first, false, true).unwrap();
+    let kf = data
+        .keyframe(
+            first,
+            calico_pretrain::RegionIds::SemanticLess,
+            calico_pretrain::CameraImages::Load,
+        )
+        .unwrap();
     assert_eq!(kf.token, batch.scenes[0].token);
     let t3 = batch.scenes[0].views[0].aug;
     let geometry = &batch.images.as_ref().unwrap().geometry.samples[0];

@@ -75,7 +75,13 @@ fn waymo_world_pools_builds_batches_and_trains() {
     // The cache files are the shared layout, keyed `<context>_<timestamp>`.
     let shared = PoolCache::open(&cfg.pool_cache_root(), &cfg.pooling).unwrap();
     assert_eq!(shared.dir(), data.cache().dir());
-    let kf = data.keyframe(0, true, false).unwrap();
+    let kf = data
+        .keyframe(
+            0,
+            calico_pretrain::RegionIds::Pooled,
+            calico_pretrain::CameraImages::Skip,
+        )
+        .unwrap();
     let files: Vec<String> = std::fs::read_dir(shared.dir())
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())

@@ -164,12 +164,27 @@ fn scan_order_puts_each_spoofed_point_before_the_return_on_its_ray() {
     assert!("first".parse::<Insertion>().is_err());
 }
 
+/// What [`firing_order_sweep`] puts on the ground.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Scene {
+    GroundOnly,
+    WithCar,
+}
+
+/// How many returns [`firing_order_sweep`]'s sensor records per ray.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Returns {
+    Single,
+    Dual,
+}
+
 /// A firing-order sweep of a flat ground 1.84 m below the sensor (rays at 0.25° azimuth steps, 12 downward
-/// rings), with a car-sized block 10 m ahead on +y when `car` is set: each ray that meets the block records the
-/// block's return first and then, behind it, the ground's when `dual` (a dual-return sensor; a single-return
+/// rings), with a car-sized block 10 m ahead on +y when `scene` is [`Scene::WithCar`]: each ray that meets the block records the
+/// block's return first and then, behind it, the ground's with [`Returns::Dual`] (a dual-return sensor; a single-return
 /// sensor records the block only), so the block's returns sit at their rays' scan positions. Returns the sweep
 /// and the indices of the block's returns.
-fn firing_order_sweep(car: bool, dual: bool) -> (Vec<LidarPoint>, Vec<usize>) {
+fn firing_order_sweep(scene: Scene, returns: Returns) -> (Vec<LidarPoint>, Vec<usize>) {
+    let (car, dual) = (scene == Scene::WithCar, returns == Returns::Dual);
     let (mut pts, mut car_idx) = (Vec::new(), Vec::new());
     let point = |d: [f32; 3], t: f32| LidarPoint {
         x_m: d[0] * t,
@@ -203,8 +218,8 @@ fn firing_order_sweep(car: bool, dual: bool) -> (Vec<LidarPoint>, Vec<usize>) {
 
 #[test]
 fn scan_order_spoofed_points_survive_the_pillar_cap_like_a_real_cars_returns() {
-    let (ground, _) = firing_order_sweep(false, true);
-    let (with_car, car_idx) = firing_order_sweep(true, true);
+    let (ground, _) = firing_order_sweep(Scene::GroundOnly, Returns::Dual);
+    let (with_car, car_idx) = firing_order_sweep(Scene::WithCar, Returns::Dual);
     assert!(car_idx.len() > 30, "the block is seen: {} returns", car_idx.len());
     let mut sample = fixture::sample(0, false);
     sample.keyframe_points = ground.len();
@@ -236,7 +251,7 @@ fn scan_order_spoofed_points_survive_the_pillar_cap_like_a_real_cars_returns() {
         "real car {real} kept, appended {appended}"
     );
     // Replacing the returns behind the spoofed points rebuilds the single-return sweep with the car in it.
-    let (single, single_idx) = firing_order_sweep(true, false);
+    let (single, single_idx) = firing_order_sweep(Scene::WithCar, Returns::Single);
     let (replaced, replaced_idx) = inject(&sample, &car, Insertion::ReplaceRay);
     assert_eq!(replaced.lidar.points[..replaced.keyframe_points], single[..]);
     assert_eq!(replaced_idx, single_idx);

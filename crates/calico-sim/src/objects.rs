@@ -237,8 +237,8 @@ pub fn build(kind: ObjectKind, paint: CarPaint, rng: &mut impl Rng) -> Model {
         ObjectKind::Trailer => trailer(rng),
         ObjectKind::ConstructionVehicle => construction(rng),
         ObjectKind::Pedestrian(p) => pedestrian(p, rng),
-        ObjectKind::Motorcycle { rider } => cycle(rng, rider, true),
-        ObjectKind::Bicycle { rider } => cycle(rng, rider, false),
+        ObjectKind::Motorcycle { rider } => cycle(rng, rider, Cycle::Motor),
+        ObjectKind::Bicycle { rider } => cycle(rng, rider, Cycle::Pedal),
         ObjectKind::TrafficCone => cone(rng),
         ObjectKind::Barrier => barrier(rng),
         ObjectKind::BicycleRack => rack(rng),
@@ -478,7 +478,17 @@ fn pedestrian(kind: PedestrianKind, rng: &mut impl Rng) -> Model {
     }
 }
 
-fn cycle(rng: &mut impl Rng, rider: bool, motor: bool) -> Model {
+/// Which two-wheeler [`cycle`] builds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Cycle {
+    /// A motorcycle.
+    Motor,
+    /// A bicycle.
+    Pedal,
+}
+
+fn cycle(rng: &mut impl Rng, rider: bool, kind: Cycle) -> Model {
+    let motor = kind == Cycle::Motor;
     let (w, l, r, tyre_hw) = if motor {
         (jitter(rng, 0.8, 0.1), jitter(rng, 2.1, 0.08), 0.31, 0.06)
     } else {

@@ -26,7 +26,7 @@ use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
 use super::{BevBackbone, BevBackboneConfig, OutGrid, POINT_DIMS};
-use crate::nn::{BatchNorm2d, BatchNormConfig};
+use crate::nn::{Activation, BatchNorm2d, BatchNormConfig};
 use crate::{Error, Result};
 
 /// Hard voxelisation (mmdet3d's `Voxelization` with `max_num_points` and `max_voxels`).
@@ -275,17 +275,14 @@ impl ConvBn {
         &self,
         x: &SparseTensor,
         cache: &mut RulebookCache,
-        relu: bool,
+        act: Activation,
         train: bool,
     ) -> Result<SparseTensor> {
         let y = match &self.conv {
             SparseLayer::Subm(c) => c.forward(x, cache)?,
             SparseLayer::Strided(c) => c.forward(x, cache)?,
         };
-        let f = match relu {
-            true => self.bn.forward_relu_t(y.features(), train)?,
-            false => self.bn.forward_t(y.features(), train)?,
-        };
+        let f = self.bn.forward_act_t(y.features(), train, act)?;
         Ok(y.with_features(f)?)
     }
 }
@@ -398,21 +395,24 @@ impl SparseEncoder {
     /// `x`: features `(voxels, in_channels)` on a `[X, Y, Z]` grid -> `(B, output_channels · Z', X', Y')`
     pub fn forward_t(&self, x: &SparseTensor, train: bool) -> Result<Tensor> {
         let mut cache = RulebookCache::new();
-        let mut x = self.conv_input.forward(x, &mut cache, true, train)?;
+        let mut x = self.conv_input.forward(x, &mut cache, Activation::Relu, train)?;
         for stage in &self.stages {
             for block in stage {
                 x = match block {
-                    Block::Down(c) => c.forward(&x, &mut cache, true, train)?,
+                    Block::Down(c) => c.forward(&x, &mut cache, Activation::Relu, train)?,
                     Block::Basic(pair) => {
                         let (a, b) = &**pair;
-                        let y = a.forward(&x, &mut cache, true, train)?;
-                        let y = b.forward(&y, &mut cache, false, train)?;
+                        let y = a.forward(&x, &mut cache, Activation::Relu, train)?;
+                        let y = b.forward(&y, &mut cache, Activation::Identity, train)?;
                         y.with_features((y.features() + x.features())?.relu()?)?
                     }
                 };
             }
         }
-        let out = self.conv_out.forward(&x, &mut cache, true, train)?.dense()?;
+        let out = self
+            .conv_out
+            .forward(&x, &mut cache, Activation::Relu, train)?
+            .dense()?;
         let (b, c, nx, ny, nz) = out.dims5()?;
         Ok(out.permute((0, 1, 4, 2, 3))?.reshape((b, c * nz, nx, ny))?)
     }
