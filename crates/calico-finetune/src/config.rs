@@ -574,7 +574,7 @@ impl FinetuneConfig {
         self.model.heads.object.as_ref().map(DetectionHead::kind)
     }
 
-    /// The config adapted to a dataset format, as [`calico_pretrain::PretrainConfig::for_dataset`] adapts a
+    /// The config adapted to a dataset format, as `calico_pretrain::PretrainConfig::for_dataset` adapts a
     /// pre-training config: `data.format`; for Waymo also the detection classes of
     /// [`crate::WAYMO_CLASSES`] (vehicle, pedestrian, cyclist), the pillar z range `[-2, 4]` m of the vehicle
     /// frame (so a `cargo xtask pretrain --dataset waymo` run's LiDAR encoder loads), the splits `training` /

@@ -398,7 +398,7 @@ pub fn augmented_points(sample: &Sample, aug: &BevAugmentation) -> Result<Vec<[f
 
 /// The head index of a sample annotation's class within its dataset's class set: a nuScenes class in
 /// BEVFusion's order ([`NUSCENES_CLASSES`]), a Waymo class in [`crate::WAYMO_CLASSES`] order (`None` for
-/// signs). Each dataset's samples carry only its own labels, and [`FinetuneConfig::validate`] checks that the
+/// signs). Each dataset's samples carry only its own labels, and `FinetuneConfig`'s [`validate`](calico_train::RunConfig::validate) checks that the
 /// head predicts as many classes as the format has.
 pub fn class_index(label: &ClassLabel) -> Option<usize> {
     match label {

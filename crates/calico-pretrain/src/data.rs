@@ -214,7 +214,7 @@ pub struct Batch {
     /// Images (stages that need them).
     pub images: Option<ImageBatch>,
     /// The order the LiDAR voxelisation visits every cloud of the batch in: a shuffle seeded by
-    /// [`lidar_order`] (BEVFusion's `PointShuffle`; only VoxelNet reads it).
+    /// `lidar_order` (BEVFusion's `PointShuffle`; only VoxelNet reads it).
     pub lidar_order: PointOrder,
 }
 

@@ -11,11 +11,11 @@
 //!   its [`RegionCache`] (over [`PoolCache`], the one implementation of the cache `cargo xtask pool` writes,
 //!   filled on demand); [`build_batch`] makes the typed [`Batch`] of a step: two views with independent BEV
 //!   augmentations (PRC) or one transformation T3 (RAD) applied to the points, the sampled points and their
-//!   region ids, and for camera stages the images warped by their augmentation ([`warp_image`]) with the
+//!   region ids, and for camera stages the images warped by their augmentation ([`warp_image`](calico_images::warp_image)) with the
 //!   [`calico_models::camera::CameraGeometry`] that carries both the image and the BEV augmentation matrices.
 //! - [`run`] / [`resume`]: the run folder (`config.toml`, one folder per stage with `metrics.jsonl`,
 //!   `loss.png` and `checkpoints/{last,final}.safetensors`, plus `losses.png` and `summary.json`), reporting
-//!   progress to an [`Observer`]. [`ensure_synthetic_world`] writes the built-in world when absent.
+//!   progress to an [`Observer`]. The built-in world is written by `calico_sim::ensure_world` (xtask calls it).
 //!
 //! A key design decision: a batch is a pure function of `(seed, stage, epoch, batch index)`. The keyframe
 //! order of an epoch, every augmentation and every point sample come from ChaCha8 generators keyed by those
@@ -45,7 +45,7 @@
 //! - Same config (seed included) and thread counts: bit-identical weights, with or without a stop and resume.
 //! - Checkpoints, caches, configs and the synthetic world are written atomically; nothing is written outside
 //!   the run folder, the region cache and the dataset folder being created.
-//! - A non-finite loss or gradient stops the run with [`Error::NonFiniteLoss`] before any weight changes; the
+//! - A non-finite loss or gradient stops the run with [`calico_train::Error::NonFiniteLoss`] (in [`Error::Train`]) before any weight changes; the
 //!   last good checkpoint stays.
 //!
 //! Sibling crates: calico-models (encoders), calico-contrast (losses, sampler, heads), calico-cluster

@@ -559,27 +559,14 @@ fn write_table<T: Serialize>(dir: &Path, name: &str, records: &[T]) -> Result<()
     })
 }
 
-/// Writes `path` atomically: the content goes to a temporary file in the same folder, which is then renamed.
+/// Writes `path` atomically through calico-io (a temporary sibling, synced, then renamed; the folder is created
+/// first), with calico-data's error naming `path`.
 pub fn write_atomic(
     path: &Path,
     fill: impl FnOnce(&mut BufWriter<std::fs::File>) -> std::io::Result<()>,
 ) -> Result<()> {
-    let file_name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{file_name}.tmp{}", std::process::id()));
-    let result = (|| {
-        let file = std::fs::File::create(&tmp)?;
-        let mut w = BufWriter::new(file);
-        fill(&mut w)?;
-        w.flush()?;
-        w.into_inner().map_err(|e| e.into_error())?.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    result.map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        Error::io(path, e)
+    calico_io::write_atomic_with(path, fill).map_err(|e| match e {
+        calico_io::Error::Io { source, .. } => Error::io(path, source),
     })
 }
 
