@@ -13,14 +13,20 @@
 //! `--print-config` prints the resolved config and exits. `--resume RUN` continues a stopped or interrupted
 //! run with the config stored in it (other settings are refused). `--device cuda:N` needs a build with the
 //! opt-in `cuda` feature (and the CUDA toolkit): `cargo run -p xtask --features cuda -- pretrain --device cuda:0`.
+//!
+//! Data-parallel: launched by `mpirun -n N` (or `srun`) from a build with `--features mpi`, the N processes
+//! train one run together (calico-mpi): `--batch` is the global batch, each rank builds its share, gradients
+//! and batch statistics are synchronised, and only rank 0 writes the run folder and prints progress. An error
+//! on any rank is printed with its rank and stops every rank (`MPI_Abort`).
 
 use std::path::{Path, PathBuf};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, bail};
 use calico_models::lidar::LidarBackbone;
+use calico_pretrain::StageFields;
 use calico_pretrain::{DeviceSpec, Method, Preset, PretrainConfig, RunSummary};
-use calico_train::{RunConfig, RunOptions};
+use calico_train::{Group, Observer, RunConfig, RunOptions, Silent};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::progress::Bars;
@@ -176,17 +182,45 @@ impl Args {
     }
 }
 
-/// Runs `cargo xtask pretrain`.
+/// Runs `cargo xtask pretrain` (data-parallel under an MPI launcher).
 pub fn run(args: Args) -> anyhow::Result<()> {
+    let (group, _mpi, launch) = calico_mpi::init()?;
+    if !group.is_single() && group.is_writer() {
+        println!(
+            "data-parallel pre-training on {} ranks ({} backend, launched by {})",
+            group.world_size(),
+            group.backend(),
+            launch.launcher
+        );
+    }
+    let result = run_in_group(args, &group);
+    if let Err(e) = &result
+        && !group.is_single()
+    {
+        eprintln!("rank {} of {}: error: {e:#}", group.rank(), group.world_size());
+        group.abort(1);
+    }
+    result
+}
+
+fn run_in_group(args: Args, group: &Group) -> anyhow::Result<()> {
     let root = crate::util::project_root();
     let t0 = Instant::now();
-    let mut observer = Bars::default();
+    let writer = group.is_writer();
+    let (mut bars, mut silent) = (Bars::default(), Silent);
+    let observer: &mut dyn Observer<StageFields> = if writer { &mut bars } else { &mut silent };
+    let options = RunOptions {
+        group: group.clone(),
+        ..RunOptions::default()
+    };
     let summary = if let Some(run_dir) = &args.resume {
         if args.overridden() || args.print_config {
             bail!("--resume continues a run with the config stored in it; other settings are not allowed");
         }
-        println!("resuming {}", run_dir.display());
-        calico_pretrain::resume(run_dir, &RunOptions::default(), &mut observer)
+        if writer {
+            println!("resuming {}", run_dir.display());
+        }
+        calico_pretrain::resume(run_dir, &options, observer)
             .with_context(|| format!("resuming {}", run_dir.display()))?
     } else {
         let cfg = args.config(&root)?;
@@ -195,9 +229,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             return Ok(());
         }
         let synthetic = root.join("data").join("synthetic");
-        if cfg.data.root == synthetic && cfg.data.format == calico_data::DatasetKind::NuScenes {
+        if cfg.data.root == synthetic && cfg.data.format == calico_data::DatasetKind::NuScenes && writer {
             write_world(&cfg, &synthetic)?;
         }
+        group.barrier()?;
         let run_dir = match &args.run {
             Some(r) => r.clone(),
             None => {
@@ -205,22 +240,27 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     .duration_since(UNIX_EPOCH)
                     .map(|d| d.as_secs())
                     .unwrap_or(0);
+                let secs = group.broadcast_u64(secs, 0)?; // one folder for every rank
                 root.join("runs")
                     .join(format!("pretrain-{}-{secs}", cfg.method.name()))
             }
         };
-        println!(
-            "run folder {} (method {}, device {}, {} compute threads)",
-            run_dir.display(),
-            cfg.method.name(),
-            cfg.device,
-            calico_pretrain::compute_threads()
-        );
-        calico_pretrain::run(&cfg, &run_dir, &RunOptions::default(), &mut observer)
+        if writer {
+            println!(
+                "run folder {} (method {}, device {}, {} compute threads)",
+                run_dir.display(),
+                cfg.method.name(),
+                cfg.device,
+                calico_pretrain::compute_threads()
+            );
+        }
+        calico_pretrain::run(&cfg, &run_dir, &options, observer)
             .with_context(|| format!("pre-training into {}", run_dir.display()))?
     };
-    observer.finish();
-    report(&summary, t0.elapsed().as_secs_f64());
+    bars.finish();
+    if writer {
+        report(&summary, t0.elapsed().as_secs_f64());
+    }
     Ok(())
 }
 

@@ -29,6 +29,9 @@ pub enum Error {
     /// A candle operation failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
+    /// A layer of calico-models failed (the head's BatchNorm).
+    #[error(transparent)]
+    Models(#[from] calico_models::Error),
 }
 
 /// `Result` with calico-contrast's [`Error`].

@@ -1,8 +1,11 @@
 //! The per-point projection head: MLP `C → hidden → out` with BatchNorm (batch statistics in training) and
-//! ReLU between, and an L2-normalised output (docs/method.md §4.1, §11 #8).
+//! ReLU between, and an L2-normalised output (docs/method.md §4.1, §11 #8). The BatchNorm is calico-models'
+//! `BatchNorm2d` (PyTorch's `BatchNorm1d` semantics on `[N, C]`, momentum 0.1), so that a data-parallel run
+//! normalises over the points of the whole global batch like every other BatchNorm.
 
-use candle_core::{ModuleT, Tensor};
-use candle_nn::{BatchNorm, BatchNormConfig, Linear, Module, VarBuilder};
+use calico_models::nn::{BatchNorm2d, BatchNormConfig};
+use candle_core::Tensor;
+use candle_nn::{Linear, Module, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
@@ -40,7 +43,7 @@ impl ProjectionHeadConfig {
 #[derive(Debug, Clone)]
 pub struct ProjectionHead {
     fc1: Linear,
-    bn: BatchNorm,
+    bn: BatchNorm2d,
     fc2: Linear,
     norm_eps: f64,
 }
@@ -56,9 +59,9 @@ impl ProjectionHead {
         let fc1 = candle_nn::linear(cfg.in_dim, cfg.hidden_dim, vb.pp("fc1"))?;
         let bn_cfg = BatchNormConfig {
             eps: cfg.bn_eps,
-            ..Default::default()
+            momentum: 0.1,
         };
-        let bn = candle_nn::batch_norm(cfg.hidden_dim, bn_cfg, vb.pp("bn"))?;
+        let bn = BatchNorm2d::new(cfg.hidden_dim, bn_cfg, vb.pp("bn"))?;
         let fc2 = candle_nn::linear(cfg.hidden_dim, cfg.out_dim, vb.pp("fc2"))?;
         Ok(ProjectionHead {
             fc1,
@@ -72,7 +75,7 @@ impl ProjectionHead {
     /// ones) or the running statistics.
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let h = self.fc1.forward(x)?; // [N, hidden]
-        let h = self.bn.forward_t(&h, train)?.relu()?;
+        let h = self.bn.forward_relu_t(&h, train)?;
         let z = self.fc2.forward(&h)?; // [N, out]
         l2_normalize(&z, self.norm_eps)
     }

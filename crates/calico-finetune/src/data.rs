@@ -247,9 +247,7 @@ pub struct InputBatch {
 /// The point order of training batch `index` of `epoch`: a seeded shuffle with its own seed, so the batch
 /// generator's draws are those of a run without it.
 pub fn lidar_order(seed: u64, epoch: u64, index: u64) -> PointOrder {
-    PointOrder::Shuffled {
-        seed: calico_train::derive_seed(seed, &[0xF17E, 0x5A0F, epoch, index]),
-    }
+    PointOrder::shuffled(calico_train::derive_seed(seed, &[0xF17E, 0x5A0F, epoch, index]))
 }
 
 /// One typed training batch.

@@ -74,13 +74,15 @@ pub fn run(
     observer: &mut dyn Observer<()>,
 ) -> Result<FinetuneSummary> {
     cfg.validate()?;
-    let open = OpenRun::open(
-        run_dir,
-        cfg,
-        RunKind::Finetuning,
-        options.existing,
-        FinetuneConfig::load,
-    )?;
+    if !options.group.is_single() {
+        return Err(calico_train::Error::NotDataParallel {
+            what: "fine-tuning",
+            world: options.group.world_size(),
+            reason: "its detection losses are normalised by the positives of the local batch (pending: issue 26)",
+        }
+        .into());
+    }
+    let open = OpenRun::open(run_dir, cfg, RunKind::Finetuning, options, FinetuneConfig::load)?;
     let data = FinetuneData::open_any(cfg)?;
     let scenes = data.scene_names();
     let unit = match cfg.data.format {
@@ -100,7 +102,7 @@ pub fn run(
         key: "task",
         name: cfg.task.name().to_string(),
     };
-    let phase = Phase::new(run_dir, tag, per_epoch, total, &rng_at)?;
+    let phase = Phase::new(run_dir, tag, per_epoch, total, &rng_at, &options.group)?;
     let net = Network::new(cfg)?;
     let mut opt = AdamW::new(&net.varmap, cfg.train.optim.clone())?;
     for prefix in [crate::LIDAR_PREFIX, crate::CAMERA_PREFIX] {
@@ -241,7 +243,7 @@ fn train_step(
     };
     let loss = options.poison(step, net.model.loss(&out, &targets)?.total)?;
     let lr = cfg.train.optim.lr * cfg.train.schedule.factor(step, total);
-    let (loss, stats) = calico_train::backward_step(opt, &loss, lr, step)?;
+    let (loss, stats) = calico_train::backward_step(opt, &loss, lr, step, &options.group)?;
     Ok(StepOutcome {
         epoch: batch.epoch,
         loss,

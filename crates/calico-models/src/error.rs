@@ -41,6 +41,9 @@ pub enum Error {
     /// A tensor operation failed inside candle.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
+    /// A collective of a data-parallel group failed (SyncBN).
+    #[error(transparent)]
+    Dist(#[from] calico_dist::Error),
     /// A sparse convolution failed in calico-sparse.
     #[error(transparent)]
     Sparse(#[from] calico_sparse::Error),

@@ -197,8 +197,8 @@ fn the_voxelnet_encoder_visits_the_points_in_the_order_of_the_batch() {
     let given = encode(PointOrder::AsGiven);
     assert_eq!(given.len(), 32 * 16 * 16, "32 channels on 16 x 16");
     assert_eq!(given, encode(PointOrder::AsGiven));
-    let shuffled = encode(PointOrder::Shuffled { seed: 1 });
-    assert_eq!(shuffled, encode(PointOrder::Shuffled { seed: 1 }), "seeded");
+    let shuffled = encode(PointOrder::shuffled(1));
+    assert_eq!(shuffled, encode(PointOrder::shuffled(1)), "seeded");
     assert_ne!(given, shuffled, "300 of the voxels: the order picks which");
-    assert_ne!(shuffled, encode(PointOrder::Shuffled { seed: 2 }));
+    assert_ne!(shuffled, encode(PointOrder::shuffled(2)));
 }

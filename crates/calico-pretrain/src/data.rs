@@ -221,9 +221,10 @@ pub struct Batch {
 /// The point order of batch `index` of `epoch` in `stage`: a seeded shuffle, from its own seed (the batch
 /// generator's draws are unchanged).
 pub fn lidar_order(seed: u64, stage: Stage, epoch: u64, index: u64) -> PointOrder {
-    PointOrder::Shuffled {
-        seed: calico_train::derive_seed(seed, &[stage.id(), 0x5A0F, epoch, index]),
-    }
+    PointOrder::shuffled(calico_train::derive_seed(
+        seed,
+        &[stage.id(), 0x5A0F, epoch, index],
+    ))
 }
 
 /// The generator of batch `index` of `epoch` in `stage` ([`calico_train::batch_rng`] on the stage's tag).
@@ -244,7 +245,25 @@ pub fn steps_per_epoch(n_keyframes: usize, batch_size: usize) -> Result<u64> {
 
 /// Builds the batch of optimizer step `step` of `stage` (a pure function of its arguments).
 pub fn build_batch(data: &PretrainData, cfg: &PretrainConfig, stage: Stage, step: u64) -> Result<Batch> {
+    build_shard(data, cfg, stage, step, 0..cfg.stage(stage).batch_size)
+}
+
+/// Builds positions `shard` of the global batch of step `step` of `stage` (a data-parallel rank's share):
+/// the same keyframes, augmentations and point order as those positions of [`build_batch`]'s batch, since
+/// every sample's generator is drawn from the batch generator in global position order.
+pub fn build_shard(
+    data: &PretrainData,
+    cfg: &PretrainConfig,
+    stage: Stage,
+    step: u64,
+    shard: std::ops::Range<usize>,
+) -> Result<Batch> {
     let b = cfg.stage(stage).batch_size;
+    if shard.start >= shard.end || shard.end > b {
+        return Err(Error::InvalidArgument(format!(
+            "positions {shard:?} are not a share of a batch of {b}"
+        )));
+    }
     let per_epoch = steps_per_epoch(data.len(), b)?;
     let (epoch, index) = (step / per_epoch, step % per_epoch);
     let order = epoch_order(cfg.seed, stage, epoch, data.len());
@@ -252,12 +271,12 @@ pub fn build_batch(data: &PretrainData, cfg: &PretrainConfig, stage: Stage, step
     let ids = &order[start..start + b];
     let mut rng = batch_rng(cfg.seed, stage, epoch, index);
     let seeds: Vec<u64> = ids.iter().map(|_| rng.next_u64()).collect();
-    let items: Vec<(SceneItem, Option<SampleImages>)> = ids
+    let items: Vec<(SceneItem, Option<SampleImages>)> = ids[shard.clone()]
         .par_iter()
-        .zip(&seeds)
+        .zip(&seeds[shard.clone()])
         .map(|(&i, &s)| build_scene(data, cfg, stage, i, s))
         .collect::<Result<_>>()?;
-    let mut scenes = Vec::with_capacity(b);
+    let mut scenes = Vec::with_capacity(shard.len());
     let mut images = Vec::new();
     for (scene, imgs) in items {
         scenes.push(scene);
@@ -269,7 +288,7 @@ pub fn build_batch(data: &PretrainData, cfg: &PretrainConfig, stage: Stage, step
         index,
         scenes,
         images,
-        lidar_order: lidar_order(cfg.seed, stage, epoch, index),
+        lidar_order: lidar_order(cfg.seed, stage, epoch, index).from_position(shard.start),
     })
 }
 

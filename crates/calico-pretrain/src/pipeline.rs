@@ -46,13 +46,8 @@ pub fn run(
     cfg.validate()?;
     let device = cfg.device.device()?;
     let t0 = Instant::now();
-    let open = OpenRun::open(
-        run_dir,
-        cfg,
-        RunKind::Pretraining,
-        options.existing,
-        PretrainConfig::load,
-    )?;
+    let group = &options.group;
+    let open = OpenRun::open(run_dir, cfg, RunKind::Pretraining, options, PretrainConfig::load)?;
     let data = PretrainData::open(cfg)?;
     let stages = cfg.method.stages();
     let needs_regions = stages
@@ -66,7 +61,16 @@ pub fn run(
             data.len(),
             data.cache().dir().display()
         ));
-        let PoolReport { cached, computed } = data.ensure_regions()?;
+        // Rank 0 pools (into the shared cache, atomically); the others wait, then find every keyframe cached.
+        let first = match group.is_writer() {
+            true => Some(data.ensure_regions()),
+            false => None,
+        };
+        group.barrier().map_err(calico_train::Error::from)?;
+        let PoolReport { cached, computed } = match first {
+            Some(report) => report?,
+            None => data.ensure_regions()?,
+        };
         pool_s = t.elapsed().as_secs_f64();
         observer.message(&format!(
             "pooled {computed} keyframes, {cached} were cached ({pool_s:.1} s)"
@@ -96,8 +100,10 @@ pub fn run(
             break;
         }
     }
-    plot_run(run_dir, &summaries)?;
-    exports(cfg, &summaries)?.write(run_dir)?;
+    if open.is_writer() {
+        plot_run(run_dir, &summaries)?;
+        exports(cfg, &summaries)?.write(run_dir)?;
+    }
     let summary = RunSummary {
         run_dir: run_dir.to_path_buf(),
         keyframes: data.len(),

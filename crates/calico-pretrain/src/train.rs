@@ -10,7 +10,7 @@ use candle_core::Device;
 use serde::Serialize;
 
 use crate::config::{PretrainConfig, Stage};
-use crate::data::{Batch, PretrainData, batch_rng, build_batch, steps_per_epoch};
+use crate::data::{Batch, PretrainData, batch_rng, build_shard, steps_per_epoch};
 use crate::error::{Error, Result};
 use crate::stages::StageModel;
 
@@ -73,7 +73,16 @@ pub(crate) fn run_stage(args: StageArgs, observer: &mut dyn Observer<StageFields
         key: "stage",
         name: stage.name().to_string(),
     };
-    let phase = Phase::new(&run_root.join(stage.name()), tag, per_epoch, total, &rng_at)?;
+    let group = &options.group;
+    let shard = group.shard(scfg.batch_size).map_err(calico_train::Error::from)?;
+    let phase = Phase::new(
+        &run_root.join(stage.name()),
+        tag,
+        per_epoch,
+        total,
+        &rng_at,
+        group,
+    )?;
     if phase.state() == PhaseState::Done {
         return Ok(phase.summary(PhaseOutcome::AlreadyDone, total..total, 0.0, scfg.batch_size)?);
     }
@@ -95,7 +104,7 @@ pub(crate) fn run_stage(args: StageArgs, observer: &mut dyn Observer<StageFields
         feed,
         model.varmap(),
         &mut opt,
-        |step| build_batch(data, cfg, stage, step),
+        |step| build_shard(data, cfg, stage, step, shard.clone()),
         |opt, step, batch| train_step(cfg, stage, &model, opt, batch, step, total, options),
         |rec| observer.step(rec),
     )?;
@@ -114,6 +123,7 @@ pub(crate) fn run_stage(args: StageArgs, observer: &mut dyn Observer<StageFields
                     data,
                     &model,
                     phase.precise_bn_steps(scfg.precise_bn_batches),
+                    shard.clone(),
                 )?;
             }
             Ok::<(), Error>(())
@@ -135,10 +145,11 @@ fn recalibrate_bn(
     data: &PretrainData,
     model: &StageModel,
     steps: std::ops::Range<u64>,
+    shard: std::ops::Range<usize>,
 ) -> Result<()> {
     let n = (steps.end - steps.start) as usize;
     calico_models::nn::recalibrate_batch_norm(n, |k| -> Result<()> {
-        let batch = build_batch(data, cfg, stage, steps.start + k as u64)?;
+        let batch = build_shard(data, cfg, stage, steps.start + k as u64, shard.clone())?;
         model.loss(&batch)?;
         Ok(())
     })
@@ -159,12 +170,12 @@ fn train_step(
     let loss = options.poison(step, loss)?;
     let scfg = cfg.stage(stage);
     let lr = scfg.optim.lr * scfg.schedule.factor(step, total);
-    let (value, stats) = calico_train::backward_step(opt, &loss, lr, step)?;
+    let (value, stats) = calico_train::backward_step(opt, &loss, lr, step, &options.group)?;
     Ok(StepOutcome {
         epoch: batch.epoch,
         loss: value,
         stats,
-        keyframes: batch.scenes.len(),
+        keyframes: scfg.batch_size,
         extra: StageFields {
             stage: stage.name(),
             terms,

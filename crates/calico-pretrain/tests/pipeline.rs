@@ -510,3 +510,114 @@ fn a_voxelnet_backbone_without_its_section_is_refused_with_the_flag_to_use() {
         "switching back restores the pillar config"
     );
 }
+
+/// The L2 norm of the difference of all `model.*` tensors of two checkpoints over the L2 norm of the first's.
+fn relative_weight_difference(a: &Path, b: &Path) -> f64 {
+    let (wa, wb) = (model_weights(a), model_weights(b));
+    assert_eq!(
+        wa.iter().map(|w| &w.0).collect::<Vec<_>>(),
+        wb.iter().map(|w| &w.0).collect::<Vec<_>>()
+    );
+    let (mut diff, mut norm) = (0f64, 0f64);
+    for ((_, x), (_, y)) in wa.iter().zip(&wb) {
+        for (p, q) in x.iter().zip(y) {
+            diff += f64::from(p - q).powi(2);
+            norm += f64::from(*p).powi(2);
+        }
+    }
+    (diff / norm.max(1e-30)).sqrt()
+}
+
+/// Files of a run folder, relative to it, sorted.
+fn files_of(root: &Path) -> Vec<PathBuf> {
+    fn walk(dir: &Path, root: &Path, out: &mut Vec<PathBuf>) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            match p.is_dir() {
+                true => walk(&p, root, out),
+                false => out.push(p.strip_prefix(root).unwrap().to_path_buf()),
+            }
+        }
+    }
+    let mut out = Vec::new();
+    walk(root, root, &mut out);
+    out.sort();
+    out
+}
+
+/// Data parallel: CALICO (PRC, then RAD on the PRC teacher; two steps each at a global batch of 2, precise BN)
+/// on two ranks of an in-process group, one keyframe each, trains what one process trains on both. PRC's first
+/// step's loss agrees to 1e-5 and its gradient norm to 1e-4 (this network's f32 rounding floor: its ReLUs and
+/// max-pools flip under rounding-level changes); every other loss (RAD's teacher is PRC's result) to 1e-3, the
+/// second step's gradient norm to 5e-3, and the final weights of both stages to 1e-3 (L2, relative): AdamW's
+/// first steps move every weight by about the learning rate whatever the gradient's size, so rounding-level
+/// gradient differences of weights whose gradient is near zero become learning-rate-sized weight differences
+/// (docs/results/data-parallel.md). Rank 0 writes the files one process writes.
+#[test]
+fn two_ranks_at_batch_one_train_what_one_process_trains_at_batch_two() {
+    let cfg = config(Method::Calico);
+    let (_t1, one) = run_dir("one");
+    let whole = calico_pretrain::run(&cfg, &one, &RunOptions::default(), &mut Silent).unwrap();
+    let (_t2, two) = run_dir("two");
+    let ranks = calico_dist::testing::ThreadGroup::run(2, |group| {
+        let options = RunOptions {
+            group,
+            ..RunOptions::default()
+        };
+        calico_pretrain::run(&cfg, &two, &options, &mut Silent).map_err(|e| calico_dist::Error::Collective {
+            op: "test run",
+            reason: e.to_string(),
+        })
+    })
+    .unwrap();
+    assert_eq!(ranks.len(), 2);
+    let logged = |d: &Path, key: &str| -> Vec<f64> {
+        calico_train::MetricsLog::read_all(&d.join("metrics.jsonl"))
+            .unwrap()
+            .iter()
+            .map(|l| l[key].as_f64().unwrap())
+            .collect()
+    };
+    for (k, (a, b)) in whole.stages.iter().zip(&ranks[0].stages).enumerate() {
+        let first = if k == 0 { [1e-5, 1e-4] } else { [1e-3, 1e-3] };
+        let rel = |x: f64, y: f64| (x - y).abs() / x.abs();
+        let (la, lb) = (logged(&a.dir, "loss"), logged(&b.dir, "loss"));
+        let (ga, gb) = (logged(&a.dir, "grad_norm"), logged(&b.dir, "grad_norm"));
+        assert_eq!((la.len(), lb.len()), (2, 2), "{}", a.name);
+        let weights = relative_weight_difference(&a.checkpoint, &b.checkpoint);
+        eprintln!(
+            "{}: losses {la:?} vs {lb:?}, gradient norms {ga:?} vs {gb:?}, final weights {weights:e} apart (L2, relative)",
+            a.name
+        );
+        assert!(
+            rel(la[0], lb[0]) <= first[0],
+            "{}: first loss {} vs {}",
+            a.name,
+            la[0],
+            lb[0]
+        );
+        assert!(
+            rel(ga[0], gb[0]) <= first[1],
+            "{}: first gradient norm {} vs {}",
+            a.name,
+            ga[0],
+            gb[0]
+        );
+        assert!(
+            rel(la[1], lb[1]) <= 1e-3,
+            "{}: second loss {} vs {}",
+            a.name,
+            la[1],
+            lb[1]
+        );
+        assert!(
+            rel(ga[1], gb[1]) <= 5e-3,
+            "{}: second gradient norm {} vs {}",
+            a.name,
+            ga[1],
+            gb[1]
+        );
+        assert!(weights <= 1e-3, "{}: final weights {weights:e} apart", a.name);
+    }
+    assert_eq!(files_of(&one), files_of(&two));
+}

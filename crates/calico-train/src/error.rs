@@ -11,6 +11,19 @@ pub enum Error {
     /// A tensor operation failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
+    /// A run that cannot be trained data-parallel (yet) was started on more than one rank.
+    #[error("{what} cannot run on {world} ranks: {reason}")]
+    NotDataParallel {
+        /// What was asked for.
+        what: &'static str,
+        /// Ranks of the group.
+        world: usize,
+        /// Why.
+        reason: &'static str,
+    },
+    /// A collective of the data-parallel group failed.
+    #[error(transparent)]
+    Dist(#[from] calico_dist::Error),
     /// A checkpoint file is malformed or does not match the model it is loaded into.
     #[error("bad checkpoint {path}: {reason}")]
     BadCheckpoint {

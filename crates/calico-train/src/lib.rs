@@ -21,6 +21,10 @@
 //!   [`Phase`]: one optimisation phase (a pre-training stage, a fine-tune) with its checkpoint metadata, exact
 //!   restore, step loop, NaN stop naming the phase and its last good checkpoint, precise BN before the `final`
 //!   checkpoint, loss plot and [`PhaseSummary`].
+//! - Data parallel: [`RunOptions::group`] (a calico-dist [`Group`]) is the group a run trains in;
+//!   [`backward_step`] averages the loss and the gradients over it ([`average_gradients`]: variables by name, in
+//!   buckets of [`BUCKET_FLOATS`]), [`Phase`] broadcasts rank 0's weights ([`broadcast_vars`]), synchronises
+//!   BatchNorm over the group while its steps run, and lets only rank 0 write.
 //! - [`Exports`]: `<run>/encoders.json`, the pre-trained parts a run exports (prefix, checkpoint, config), so
 //!   that a fine-tune or an export loads them through the checkpoint format alone.
 //!
@@ -50,6 +54,7 @@
 mod checkpoint;
 pub mod config;
 mod device;
+mod dist;
 mod error;
 mod exports;
 mod lifecycle;
@@ -60,9 +65,11 @@ mod plot;
 mod run;
 mod steps;
 
+pub use calico_dist::Group;
 pub use checkpoint::{CheckpointMeta, LoadedCheckpoint, RngState, save_checkpoint};
 pub use config::{Preset, RunConfig};
 pub use device::DeviceSpec;
+pub use dist::{BUCKET_FLOATS, average_gradients, broadcast_vars};
 pub use error::{Error, Result};
 pub use exports::{EXPORTS_FILE, ExportedPart, Exports};
 pub use lifecycle::{Existing, Observer, OpenRun, RunKind, RunOptions, Silent, read_summary, resume};

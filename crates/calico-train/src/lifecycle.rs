@@ -57,6 +57,10 @@ pub struct RunOptions {
     pub stop_at_step: Option<u64>,
     /// Testing aid for the NaN guard: the loss of this 0-based step of every phase is replaced by NaN.
     pub inject_nan_at_step: Option<u64>,
+    /// The data-parallel group this process trains in (one process by default): every rank builds its
+    /// share of each global batch, gradients and batch statistics are synchronised, and only rank 0 writes
+    /// the run folder.
+    pub group: calico_dist::Group,
 }
 
 impl RunOptions {
@@ -98,20 +102,53 @@ pub struct Silent;
 impl<F> Observer<F> for Silent {}
 
 /// A run folder opened for training: created, locked for the life of this value, its config written or
-/// checked.
+/// checked (by rank 0 of a data-parallel group; the other ranks only read it).
 #[derive(Debug)]
 pub struct OpenRun {
     root: PathBuf,
     resumed: bool,
-    _lock: File,
+    writer: bool,
+    _lock: Option<File>,
 }
 
 impl OpenRun {
     /// Opens `root` for a run of `cfg`: creates the folder, takes its `run.lock` ([`Error::RunLocked`] while
     /// another process trains there), then either writes `config.toml` (a new run) or, when the folder
-    /// already holds one, refuses it ([`Error::RunExists`], unless `existing` is [`Existing::Resume`]) or
-    /// checks that the stored config, read with `load`, equals `cfg` ([`Error::ConfigDiffers`]).
+    /// already holds one, refuses it ([`Error::RunExists`], unless `options.existing` is
+    /// [`Existing::Resume`]) or checks that the stored config, read with `load`, equals `cfg`
+    /// ([`Error::ConfigDiffers`]). In a data-parallel group rank 0 does all that and the other ranks wait for
+    /// it, touch nothing and learn from rank 0 whether the run was resumed.
     pub fn open<C, E>(
+        root: &Path,
+        cfg: &C,
+        kind: RunKind,
+        options: &RunOptions,
+        load: impl FnOnce(&Path) -> std::result::Result<C, E>,
+    ) -> std::result::Result<Self, E>
+    where
+        C: Serialize + PartialEq,
+        E: From<Error>,
+    {
+        let group = &options.group;
+        if !group.is_writer() {
+            let resumed = group.broadcast_u64(0, 0).map_err(Error::from)? == 1;
+            return Ok(OpenRun {
+                root: root.to_path_buf(),
+                resumed,
+                writer: false,
+                _lock: None,
+            });
+        }
+        let run = Self::open_writer(root, cfg, kind, options.existing, load)?;
+        if !group.is_single() {
+            group
+                .broadcast_u64(u64::from(run.resumed), 0)
+                .map_err(Error::from)?;
+        }
+        Ok(run)
+    }
+
+    fn open_writer<C, E>(
         root: &Path,
         cfg: &C,
         kind: RunKind,
@@ -148,7 +185,8 @@ impl OpenRun {
         Ok(OpenRun {
             root: root.to_path_buf(),
             resumed,
-            _lock: lock,
+            writer: true,
+            _lock: Some(lock),
         })
     }
 
@@ -167,8 +205,16 @@ impl OpenRun {
         self.write_json("summary.json", summary)
     }
 
-    /// Writes `<run>/<name>` as pretty JSON, atomically.
+    /// Whether this process writes the run folder (rank 0).
+    pub fn is_writer(&self) -> bool {
+        self.writer
+    }
+
+    /// Writes `<run>/<name>` as pretty JSON, atomically (rank 0 only; the other ranks write nothing).
     pub fn write_json<S: Serialize>(&self, name: &str, value: &S) -> Result<()> {
+        if !self.writer {
+            return Ok(());
+        }
         let path = self.root.join(name);
         let json = serde_json::to_string_pretty(value).map_err(|e| Error::BadConfig {
             path: path.clone(),
@@ -227,21 +273,21 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let root = dir.path().join("run");
         let cfg = Cfg { seed: 3 };
-        let run = OpenRun::open(&root, &cfg, RunKind::Finetuning, Existing::Refuse, load).unwrap();
+        let run = OpenRun::open(&root, &cfg, RunKind::Finetuning, &RunOptions::default(), load).unwrap();
         assert!(!run.resumed());
         run.write_summary(&serde_json::json!({"steps": 2})).unwrap();
         drop(run);
         assert_eq!(read_summary(&root).unwrap().unwrap()["steps"], 2);
-        let err = OpenRun::open(&root, &cfg, RunKind::Finetuning, Existing::Refuse, load).unwrap_err();
+        let err = OpenRun::open(&root, &cfg, RunKind::Finetuning, &RunOptions::default(), load).unwrap_err();
         assert!(matches!(err, Error::RunExists { .. }), "{err}");
         assert!(err.to_string().contains("already holds a run"), "{err}");
-        let again = OpenRun::open(&root, &cfg, RunKind::Finetuning, Existing::Resume, load).unwrap();
+        let again = OpenRun::open(&root, &cfg, RunKind::Finetuning, &RunOptions::resuming(), load).unwrap();
         assert!(again.resumed());
         let other = OpenRun::open(
             &root,
             &Cfg { seed: 4 },
             RunKind::Finetuning,
-            Existing::Resume,
+            &RunOptions::resuming(),
             load,
         );
         assert!(
@@ -253,13 +299,13 @@ mod tests {
             &root,
             &Cfg { seed: 4 },
             RunKind::Finetuning,
-            Existing::Resume,
+            &RunOptions::resuming(),
             load,
         );
         assert!(matches!(other, Err(Error::ConfigDiffers { .. })));
         let resumed = resume(&root, &RunOptions::default(), load, |c, r, o| {
             assert_eq!(o.existing, Existing::Resume);
-            OpenRun::open(r, c, RunKind::Finetuning, o.existing, load).map(|run| run.resumed())
+            OpenRun::open(r, c, RunKind::Finetuning, o, load).map(|run| run.resumed())
         });
         assert!(resumed.unwrap());
     }

@@ -100,6 +100,11 @@ impl AdamW {
         Ok(Self { cfg, slots, step: 0 })
     }
 
+    /// The variables, in the optimizer's order (by name).
+    pub fn vars(&self) -> impl Iterator<Item = &Var> {
+        self.slots.iter().map(|s| &s.var)
+    }
+
     /// Steps taken so far.
     pub fn step_count(&self) -> u64 {
         self.step

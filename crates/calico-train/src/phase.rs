@@ -97,6 +97,7 @@ pub struct Feed {
 /// One phase: its folder, step counts and tag, and the data position of every step.
 pub struct Phase<'a> {
     dir: RunDir,
+    group: calico_dist::Group,
     tag: PhaseTag,
     per_epoch: u64,
     total: u64,
@@ -115,14 +116,16 @@ impl std::fmt::Debug for Phase<'_> {
 }
 
 impl<'a> Phase<'a> {
-    /// The phase in `dir` (created), of `total` steps in epochs of `per_epoch`; `rng_at(epoch, index)` is the
-    /// generator position of batch `index` of `epoch` (what checkpoints store and resumes check).
+    /// The phase in `dir` (created by rank 0 of `group`), of `total` steps in epochs of `per_epoch`;
+    /// `rng_at(epoch, index)` is the generator position of batch `index` of `epoch` (what checkpoints store and
+    /// resumes check). Every rank of `group` trains it; only rank 0 writes its folder.
     pub fn new(
         dir: &std::path::Path,
         tag: PhaseTag,
         per_epoch: u64,
         total: u64,
         rng_at: &'a (dyn Fn(u64, u64) -> RngState + Sync),
+        group: &calico_dist::Group,
     ) -> Result<Self> {
         if per_epoch == 0 {
             return Err(Error::InvalidArgument(format!(
@@ -131,7 +134,12 @@ impl<'a> Phase<'a> {
             )));
         }
         Ok(Phase {
-            dir: RunDir::create(dir)?,
+            dir: if group.is_writer() {
+                RunDir::create(dir)?
+            } else {
+                RunDir::at(dir)
+            },
+            group: group.clone(),
             tag,
             per_epoch,
             total,
@@ -207,7 +215,9 @@ impl<'a> Phase<'a> {
     /// Runs steps `start..stop` on calico-train's step loop: `build(step)` makes a batch on the data workers,
     /// `step` trains on it, every record goes to `metrics.jsonl` and `observe`, and `last` is saved at the
     /// feed's cadence and at `stop`. A non-finite loss stops the run with an [`Error::NonFiniteLoss`] that
-    /// names this phase and its last good checkpoint (no NaN state is ever saved). Returns the wall time.
+    /// names this phase and its last good checkpoint (no NaN state is ever saved). In a data-parallel group
+    /// rank 0's weights are broadcast first, batch statistics are synchronised over the group while the steps
+    /// run (`calico_dist::sync`), and only rank 0 writes the log and the checkpoints. Returns the wall time.
     #[allow(clippy::too_many_arguments)]
     pub fn train<B, T, E>(
         &self,
@@ -224,7 +234,13 @@ impl<'a> Phase<'a> {
         T: Serialize,
         E: Send + From<Error> + NamedFault,
     {
-        let mut log = self.dir.metrics_log(Some(steps.start))?;
+        let writer = self.group.is_writer();
+        let mut log = match writer {
+            true => Some(self.dir.metrics_log(Some(steps.start))?),
+            false => None,
+        };
+        crate::dist::broadcast_vars(&self.group, varmap)?;
+        let _sync = calico_dist::sync::install(&self.group);
         let plan = StepPlan {
             start: steps.start,
             stop: steps.end,
@@ -238,11 +254,14 @@ impl<'a> Phase<'a> {
         run_steps(
             &plan,
             opt,
-            &mut log,
+            log.as_mut(),
             build,
             |opt, s, batch| step(opt, s, batch).map_err(|e| self.name_fault(e, &last)),
             observe,
-            |opt, done, loss| Ok(save_checkpoint(&last, varmap, Some(opt), &self.meta(done, loss))?),
+            |opt, done, loss| match writer {
+                true => Ok(save_checkpoint(&last, varmap, Some(opt), &self.meta(done, loss))?),
+                false => Ok(()),
+            },
         )?;
         Ok(t0.elapsed().as_secs_f64())
     }
@@ -258,26 +277,36 @@ impl<'a> Phase<'a> {
         self.total..self.total + batches as u64
     }
 
-    /// Ends a phase whose steps are all done: `recalibrate` (precise BN, or nothing) runs first, then the
-    /// `final` checkpoint is written. A run interrupted in between redoes both from `last` on resume.
+    /// Ends a phase whose steps are all done: `recalibrate` (precise BN, or nothing; with batch statistics
+    /// synchronised over the group) runs first, then rank 0 writes the `final` checkpoint and every rank waits
+    /// for it (a later phase may read it). A run interrupted in between redoes both from `last` on resume.
     pub fn finish<E: From<Error>>(
         &self,
         varmap: &VarMap,
         opt: &AdamW,
         recalibrate: impl FnOnce() -> std::result::Result<(), E>,
     ) -> std::result::Result<(), E> {
-        recalibrate()?;
-        save_checkpoint(
-            &self.final_path(),
-            varmap,
-            Some(opt),
-            &self.meta(self.total, f64::NAN),
-        )?;
+        {
+            let _sync = calico_dist::sync::install(&self.group);
+            recalibrate()?;
+        }
+        if self.group.is_writer() {
+            save_checkpoint(
+                &self.final_path(),
+                varmap,
+                Some(opt),
+                &self.meta(self.total, f64::NAN),
+            )?;
+        }
+        self.group.barrier().map_err(Error::from)?;
         Ok(())
     }
 
     /// `loss.png`: every logged step of the phase (across resumes) as one series.
     pub fn plot_loss(&self, title: &str, series_name: &str) -> Result<()> {
+        if !self.group.is_writer() {
+            return Ok(());
+        }
         plot_logged_loss(&self.dir, title, series_name)
     }
 

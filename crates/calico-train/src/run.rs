@@ -54,6 +54,13 @@ impl RunDir {
         })
     }
 
+    /// The folder `root` as it is, created or not (a data-parallel rank that only reads what rank 0 writes).
+    pub fn at(root: &Path) -> Self {
+        Self {
+            root: root.to_path_buf(),
+        }
+    }
+
     /// The folder.
     pub fn path(&self) -> &Path {
         &self.root

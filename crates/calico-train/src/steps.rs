@@ -75,13 +75,13 @@ pub struct StepRecord<T> {
 /// Runs steps `plan.start..plan.stop`: `build(step)` makes a batch (a pure function of the step, called on the
 /// worker threads: worker `w` builds `start + w, start + w + W, ...` into its own bounded channel, read
 /// round-robin, so batches arrive in step order), `step(state, step, batch)` trains on it, the record is
-/// appended to `log` and shown to `observe`, and `checkpoint(state, done, loss)` runs after every
+/// appended to `log` (when there is one: rank 0 of a data-parallel group) and shown to `observe`, and `checkpoint(state, done, loss)` runs after every
 /// `checkpoint_every_steps` completed steps and at `stop`. `state` is what both mutate or read (the
 /// optimizer). The first error (a batch, a step, a checkpoint) ends the loop.
 pub fn run_steps<S, B, T, E>(
     plan: &StepPlan,
     state: &mut S,
-    log: &mut MetricsLog,
+    mut log: Option<&mut MetricsLog>,
     build: impl Fn(u64) -> std::result::Result<B, E> + Sync,
     mut step: impl FnMut(&mut S, u64, &B) -> std::result::Result<StepOutcome<T>, E>,
     mut observe: impl FnMut(&StepRecord<T>),
@@ -120,7 +120,9 @@ where
                 step_s,
                 extra: out.extra,
             };
-            log.append(&rec)?;
+            if let Some(log) = log.as_deref_mut() {
+                log.append(&rec)?;
+            }
             observe(&rec);
             let done = s + 1;
             if done % plan.checkpoint_every_steps.max(1) == 0 || done == plan.stop {
@@ -157,10 +159,18 @@ fn spawn_workers<'s, 'e: 's, B: Send + 'e, E: Send + 'e>(
         .collect()
 }
 
-/// The optimizer half of a step: the loss value (an [`Error::NonFiniteLoss`] at `step` when it is not finite,
-/// before any gradient), the backward pass and one AdamW step at `lr`. Returns the loss and the step's stats.
-pub fn backward_step(opt: &mut AdamW, loss: &Tensor, lr: f64, step: u64) -> Result<(f64, StepStats)> {
-    let value = f64::from(loss.to_dtype(DType::F32)?.to_scalar::<f32>()?);
+/// The optimizer half of a step: the loss value, averaged over the ranks of `group` (an
+/// [`Error::NonFiniteLoss`] at `step` on every rank when it is not finite on one, before any gradient), the
+/// backward pass, the gradients averaged over the ranks ([`crate::average_gradients`]) and one AdamW step at
+/// `lr`. Returns the (mean) loss and the step's stats.
+pub fn backward_step(
+    opt: &mut AdamW,
+    loss: &Tensor,
+    lr: f64,
+    step: u64,
+    group: &calico_dist::Group,
+) -> Result<(f64, StepStats)> {
+    let value = group.mean_f64(f64::from(loss.to_dtype(DType::F32)?.to_scalar::<f32>()?))?;
     let non_finite = |value| Error::NonFiniteLoss {
         phase: None,
         step,
@@ -170,7 +180,8 @@ pub fn backward_step(opt: &mut AdamW, loss: &Tensor, lr: f64, step: u64) -> Resu
     if !value.is_finite() {
         return Err(non_finite(value));
     }
-    let grads = loss.backward()?;
+    let mut grads = loss.backward()?;
+    crate::dist::average_gradients(group, opt, &mut grads)?;
     let stats = opt.step(&grads, lr).map_err(|e| match e {
         Error::NonFiniteLoss { value, .. } => non_finite(value),
         other => other,
@@ -250,7 +261,7 @@ mod tests {
         let result = run_steps(
             p,
             &mut seen,
-            &mut log,
+            Some(&mut log),
             |s| match fail_batch_at {
                 Some(f) if f == s => Err(Error::InvalidArgument(format!("batch {s}"))),
                 _ => Ok(s * 10),
@@ -323,10 +334,11 @@ mod tests {
             .unwrap();
         let mut opt = AdamW::new(&varmap, crate::AdamWConfig::calico_pretrain()).unwrap();
         let loss = (w.sum_all().unwrap() * f64::NAN).unwrap();
-        let err = backward_step(&mut opt, &loss, 0.1, 3).unwrap_err();
+        let single = calico_dist::Group::single();
+        let err = backward_step(&mut opt, &loss, 0.1, 3, &single).unwrap_err();
         assert!(matches!(err, Error::NonFiniteLoss { step: 3, .. }));
         assert_eq!(w.to_vec1::<f32>().unwrap(), vec![1.0]);
-        let (value, stats) = backward_step(&mut opt, &w.sum_all().unwrap(), 0.1, 4).unwrap();
+        let (value, stats) = backward_step(&mut opt, &w.sum_all().unwrap(), 0.1, 4, &single).unwrap();
         assert_eq!((value, stats.lr), (1.0, 0.1));
         assert!(w.to_vec1::<f32>().unwrap()[0] < 1.0);
     }

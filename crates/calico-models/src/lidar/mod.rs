@@ -373,20 +373,40 @@ pub enum PointOrder {
     /// The order given (evaluation, and the pillar encoder always).
     #[default]
     AsGiven,
-    /// A seeded shuffle of each cloud (BEVFusion's training `PointShuffle`; sample `i` shuffles with
-    /// `seed ^ i`); only VoxelNet's hard voxelisation takes it, pillarisation keeps the order given.
+    /// A seeded shuffle of each cloud (BEVFusion's training `PointShuffle`; sample `i` of the clouds given
+    /// shuffles with `seed ^ (first + i)`); only VoxelNet's hard voxelisation takes it, pillarisation keeps
+    /// the order given.
     Shuffled {
         /// The batch's shuffle seed (a pure function of the run's seed and the batch).
         seed: u64,
+        /// The position of the first cloud given in the global batch (a data-parallel rank's shard start),
+        /// so that every sample shuffles the same way on any number of ranks.
+        first: u64,
     },
 }
 
 impl PointOrder {
-    /// The shuffle seed, `None` for [`PointOrder::AsGiven`].
-    pub fn shuffle_seed(self) -> Option<u64> {
+    /// A shuffle with `seed` of a batch given whole.
+    pub fn shuffled(seed: u64) -> Self {
+        PointOrder::Shuffled { seed, first: 0 }
+    }
+
+    /// The same order for the clouds of a shard starting at position `first` of the global batch.
+    pub fn from_position(self, first: usize) -> Self {
+        match self {
+            PointOrder::AsGiven => PointOrder::AsGiven,
+            PointOrder::Shuffled { seed, .. } => PointOrder::Shuffled {
+                seed,
+                first: first as u64,
+            },
+        }
+    }
+
+    /// The shuffle seed of cloud `sample` of the clouds given, `None` for [`PointOrder::AsGiven`].
+    pub fn sample_seed(self, sample: usize) -> Option<u64> {
         match self {
             PointOrder::AsGiven => None,
-            PointOrder::Shuffled { seed } => Some(seed),
+            PointOrder::Shuffled { seed, first } => Some(seed ^ (first + sample as u64)),
         }
     }
 }
@@ -459,7 +479,7 @@ impl LidarEncoder {
     pub fn encode(&self, points: LidarPoints, dev: &Device, train: bool) -> Result<Tensor> {
         match &self.net {
             LidarNet::PointPillars(p) => p.encode_points(points.clouds, dev, train),
-            LidarNet::VoxelNet(v) => v.encode_points(points.clouds, dev, train, points.order.shuffle_seed()),
+            LidarNet::VoxelNet(v) => v.encode_points(points.clouds, dev, train, points.order),
         }
     }
 

@@ -25,7 +25,7 @@ use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
-use super::{BevBackbone, BevBackboneConfig, OutGrid, POINT_DIMS};
+use super::{BevBackbone, BevBackboneConfig, OutGrid, POINT_DIMS, PointOrder};
 use crate::nn::{Activation, BatchNorm2d, BatchNormConfig};
 use crate::{Error, Result};
 
@@ -137,22 +137,22 @@ pub fn hard_voxelize(
     cfg: &HardVoxelConfig,
     batch: &[&[[f32; POINT_DIMS]]],
     train: bool,
-    shuffle_seed: Option<u64>,
+    order: PointOrder,
 ) -> Result<VoxelBatch> {
     let grid = cfg.grid()?;
     let max_voxels = cfg.max_voxels[usize::from(!train)];
     let (mut coords, mut means) = (Vec::new(), Vec::new());
     for (b, points) in batch.iter().enumerate() {
-        let mut order: Vec<usize> = (0..points.len()).collect();
-        if let Some(seed) = shuffle_seed {
-            order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ b as u64));
+        let mut visit: Vec<usize> = (0..points.len()).collect();
+        if let Some(seed) = order.sample_seed(b) {
+            visit.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
         }
-        let a = assign(cfg, grid, points, &order, max_voxels);
+        let a = assign(cfg, grid, points, &visit, max_voxels);
         let (mut sums, mut counts) = (
             vec![[0f32; POINT_DIMS]; a.cells.len()],
             vec![0usize; a.cells.len()],
         );
-        for &i in &order {
+        for &i in &visit {
             if let Some(v) = a.voxel_of_point[i] {
                 counts[v] += 1;
                 sums[v].iter_mut().zip(&points[i]).for_each(|(s, x)| *s += x);
@@ -585,7 +585,7 @@ impl VoxelNetEncoder {
         })
     }
 
-    /// Voxelises (a seeded shuffle first when `shuffle_seed` is given) and encodes a batch of point clouds.
+    /// Voxelises (each cloud visited in `order`) and encodes a batch of point clouds.
     ///
     /// # Shapes
     /// -> `(B, C, X', Y')`
@@ -594,9 +594,9 @@ impl VoxelNetEncoder {
         batch: &[&[[f32; POINT_DIMS]]],
         dev: &Device,
         train: bool,
-        shuffle_seed: Option<u64>,
+        order: PointOrder,
     ) -> Result<Tensor> {
-        let v = hard_voxelize(&self.cfg.voxelize, batch, train, shuffle_seed)?;
+        let v = hard_voxelize(&self.cfg.voxelize, batch, train, order)?;
         let n = v.coords.len();
         let feats = Tensor::from_vec(v.means, (n, POINT_DIMS), dev)?;
         let x = SparseTensor::from_coords(feats, v.coords, self.cfg.encoder.sparse_shape, batch.len())?;
@@ -738,7 +738,7 @@ mod tests {
             p(9.0, 0.0),
             p(3.5, 5.0),
         ];
-        let v = hard_voxelize(&cfg, &[&pts], true, None).unwrap();
+        let v = hard_voxelize(&cfg, &[&pts], true, PointOrder::AsGiven).unwrap();
         assert_eq!(
             v.coords,
             vec![[0, 0, 0, 0], [0, 2, 0, 0]],
@@ -746,14 +746,14 @@ mod tests {
         );
         assert_eq!(v.means[3], 2.0, "mean of the first two points");
         assert_eq!(v.means[POINT_DIMS + 3], 4.0);
-        let test = hard_voxelize(&cfg, &[&pts], false, None).unwrap();
+        let test = hard_voxelize(&cfg, &[&pts], false, PointOrder::AsGiven).unwrap();
         assert_eq!(
             test.coords.len(),
             3,
             "3 voxels in testing, the out-of-range point dropped"
         );
-        let a = hard_voxelize(&cfg, &[&pts], true, Some(7)).unwrap();
-        let b = hard_voxelize(&cfg, &[&pts], true, Some(7)).unwrap();
+        let a = hard_voxelize(&cfg, &[&pts], true, PointOrder::shuffled(7)).unwrap();
+        let b = hard_voxelize(&cfg, &[&pts], true, PointOrder::shuffled(7)).unwrap();
         assert_eq!((a.coords.clone(), a.means.clone()), (b.coords, b.means), "seeded");
         assert_eq!(HardVoxelConfig::nuscenes().grid().unwrap(), [1440, 1440, 40]);
     }
@@ -765,7 +765,9 @@ mod tests {
         let cfg = VoxelNetConfig::tiny();
         let enc = VoxelNetEncoder::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
         let (a, b) = (cloud(1, 6000), cloud(2, 5000));
-        let bev = enc.encode_points(&[&a, &b], &dev, true, Some(3)).unwrap();
+        let bev = enc
+            .encode_points(&[&a, &b], &dev, true, PointOrder::shuffled(3))
+            .unwrap();
         assert_eq!(bev.dims(), &[2, 32, 16, 16]);
         let grads = bev.sqr().unwrap().sum_all().unwrap().backward().unwrap();
         let missing = crate::nn::vars_without_gradient(&vm, &grads).unwrap();

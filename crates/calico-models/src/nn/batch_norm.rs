@@ -138,6 +138,26 @@ where
     Ok(())
 }
 
+/// SyncBN's moments: the mean and biased variance of `x` over `axes` and over every rank of `group` (two
+/// passes, each a [`calico_dist::sync::all_reduce`] of per-channel sums, so the gradient flows to every
+/// rank's input through the shared statistics), the centred values and the global count per channel.
+fn synced_moments(
+    x: &Tensor,
+    axes: &[usize],
+    channels: usize,
+    group: &calico_dist::Group,
+) -> Result<(Tensor, Tensor, Tensor, usize)> {
+    let mut count = [(x.elem_count() / channels.max(1)) as f64];
+    group.all_reduce_f64(&mut count)?;
+    let n = count[0];
+    let sum = calico_dist::sync::all_reduce(&x.sum_keepdim(axes)?, group)?;
+    let mean = (sum / n)?;
+    let centred = x.broadcast_sub(&mean)?;
+    let sq = calico_dist::sync::all_reduce(&centred.sqr()?.sum_keepdim(axes)?, group)?;
+    let var = (sq / n)?;
+    Ok((mean, centred, var, n as usize))
+}
+
 /// Batch normalisation over the channel axis of `(b, c, ..)` tensors.
 #[derive(Debug, Clone)]
 pub struct BatchNorm2d {
@@ -200,7 +220,7 @@ impl BatchNorm2d {
     /// `x: (b, c, ..)` -> same shape
     pub fn forward_act_t(&self, x: &Tensor, train: bool, act: Activation) -> Result<Tensor> {
         let fused = calico_ops::use_fused(x) && x.dtype() == DType::F32 && x.rank() >= 2;
-        if !fused {
+        if !fused || (train && calico_dist::sync::current().is_some()) {
             return self.forward_generic(x, train, act);
         }
         let (op, stats) = self.op(train, act)?;
@@ -219,8 +239,9 @@ impl BatchNorm2d {
         train: bool,
         act: Activation,
     ) -> Result<Tensor> {
+        let synced = train && calico_dist::sync::current().is_some();
         let geo = match conv.fused_geometry(x) {
-            Some(geo) if x.dtype() == DType::F32 && self.weight.dtype() == DType::F32 => geo,
+            Some(geo) if x.dtype() == DType::F32 && self.weight.dtype() == DType::F32 && !synced => geo,
             _ => return self.forward_act_t(&conv.forward(x)?, train, act),
         };
         let (bn, stats) = self.op(train, act)?;
@@ -297,15 +318,21 @@ impl BatchNorm2d {
         let beta = self.bias.to_dtype(dtype)?.reshape(shape.as_slice())?;
         let y = if train {
             let axes: Vec<usize> = (0..rank).filter(|&d| d != 1).collect();
-            let count = x.elem_count() / c.max(1);
+            let (mean, centred, var, count) = match calico_dist::sync::current() {
+                None => {
+                    let count = x.elem_count() / c.max(1);
+                    let mean = xf.mean_keepdim(axes.as_slice())?;
+                    let centred = xf.broadcast_sub(&mean)?;
+                    let var = centred.sqr()?.mean_keepdim(axes.as_slice())?; // biased
+                    (mean, centred, var, count)
+                }
+                Some(group) => synced_moments(&xf, axes.as_slice(), c, &group)?,
+            };
             if count < 2 {
                 return Err(Error::InvalidArgument(format!(
                     "batch norm: {count} value per channel in training, need at least 2"
                 )));
             }
-            let mean = xf.mean_keepdim(axes.as_slice())?;
-            let centred = xf.broadcast_sub(&mean)?;
-            let var = centred.sqr()?.mean_keepdim(axes.as_slice())?; // biased
             let unbias = count as f64 / (count as f64 - 1.0);
             self.blend_running(
                 &mean.detach().flatten_all()?,

@@ -1,0 +1,154 @@
+//! calico's MPI backend for data-parallel training: calico-dist's [`Collective`] over the system's MPI
+//! (OpenMPI 4.1 on Debian) through rsmpi, so that `mpirun -n 4 xtask pretrain ...` and SLURM's `srun` launch
+//! a data-parallel run with the engines clusters already have.
+//!
+//! # Overview
+//! - [`Launch`]: what the environment says about the launch ([`Launch::detect`]: OpenMPI's
+//!   `OMPI_COMM_WORLD_*`, PMI's `PMI_SIZE` / `PMI_RANK`, SLURM's `SLURM_NTASKS` / `SLURM_PROCID` /
+//!   `SLURM_LOCALID`).
+//! - [`init`]: under a launcher that starts more than one process, initialises MPI and returns the world's
+//!   [`Group`] and the [`Session`] that finalises MPI when dropped; alone, the single-process group. A
+//!   binary built without the cargo feature `mpi` refuses a multi-process launch with [`Error::NotBuilt`]
+//!   instead of running N independent copies.
+//!
+//! A key design decision: MPI is called from the training thread only (`MPI_THREAD_FUNNELED` is all that is
+//! asked for) and every collective is blocking and in program order on every rank; an error on one rank is
+//! turned into `MPI_Abort` by the caller ([`Group::abort`]), so no rank waits forever for a peer that stopped.
+//!
+//! # Example
+//! ```
+//! use calico_mpi::Launch;
+//! let launch = Launch::from_vars(|k| match k {
+//!     "OMPI_COMM_WORLD_SIZE" => Some("4".to_string()),
+//!     "OMPI_COMM_WORLD_RANK" => Some("2".to_string()),
+//!     "OMPI_COMM_WORLD_LOCAL_RANK" => Some("0".to_string()),
+//!     _ => None,
+//! });
+//! assert_eq!(launch, Launch { world_size: 4, rank: 2, local_rank: 0, launcher: "mpirun" });
+//! assert_eq!(Launch::from_vars(|_| None).world_size, 1);
+//! ```
+#![deny(missing_docs)]
+#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
+
+pub use calico_dist::{Collective, Group};
+
+#[cfg(feature = "mpi")]
+mod backend;
+
+/// The one error type of calico-mpi.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A multi-process launch of a binary built without the `mpi` feature.
+    #[error(
+        "{launcher} started {world_size} processes, but this binary was built without MPI: build it with \
+         `cargo build -p xtask --features mpi` (needs openmpi-bin, libopenmpi-dev and libclang-dev)"
+    )]
+    NotBuilt {
+        /// Processes the launcher started.
+        world_size: usize,
+        /// The launcher.
+        launcher: &'static str,
+    },
+    /// MPI could not be initialised, or reports a world that differs from the launcher's.
+    #[error("MPI: {0}")]
+    Init(String),
+}
+
+/// What the environment says about how this process was launched.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Launch {
+    /// Processes in the job (1 when no launcher is found).
+    pub world_size: usize,
+    /// This process's rank.
+    pub rank: usize,
+    /// Its rank among the processes of its machine (the GPU it takes: `--device cuda` means `cuda:<local_rank>`).
+    pub local_rank: usize,
+    /// `mpirun` (OpenMPI), `pmi` (MPICH / Hydra), `srun` (SLURM) or `none`.
+    pub launcher: &'static str,
+}
+
+impl Launch {
+    /// The launch of this process, from its environment variables.
+    pub fn detect() -> Self {
+        Self::from_vars(|k| std::env::var(k).ok())
+    }
+
+    /// The launch described by `var` (an environment lookup): OpenMPI's `OMPI_COMM_WORLD_{SIZE,RANK,LOCAL_RANK}`,
+    /// else PMI's `PMI_{SIZE,RANK}` (with `MPI_LOCALRANKID`), else SLURM's `SLURM_{NTASKS,PROCID,LOCALID}`, else
+    /// one process.
+    pub fn from_vars(var: impl Fn(&str) -> Option<String>) -> Self {
+        let num = |k: &str| var(k).and_then(|v| v.trim().parse::<usize>().ok());
+        let sources: [(&'static str, [&str; 3]); 3] = [
+            (
+                "mpirun",
+                [
+                    "OMPI_COMM_WORLD_SIZE",
+                    "OMPI_COMM_WORLD_RANK",
+                    "OMPI_COMM_WORLD_LOCAL_RANK",
+                ],
+            ),
+            ("pmi", ["PMI_SIZE", "PMI_RANK", "MPI_LOCALRANKID"]),
+            ("srun", ["SLURM_NTASKS", "SLURM_PROCID", "SLURM_LOCALID"]),
+        ];
+        for (launcher, [size, rank, local]) in sources {
+            if let (Some(world_size), Some(rank)) = (num(size), num(rank)) {
+                return Launch {
+                    world_size: world_size.max(1),
+                    rank,
+                    local_rank: num(local).unwrap_or(0),
+                    launcher,
+                };
+            }
+        }
+        Launch {
+            world_size: 1,
+            rank: 0,
+            local_rank: 0,
+            launcher: "none",
+        }
+    }
+}
+
+/// Keeps MPI initialised while it lives (MPI is finalised when it drops).
+pub struct Session {
+    #[cfg(feature = "mpi")]
+    _universe: Option<backend::Universe>,
+}
+
+impl std::fmt::Debug for Session {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("calico_mpi::Session")
+    }
+}
+
+/// The group this process trains in: under a launcher that started more than one process, MPI's world
+/// (initialised here); otherwise one process. Keep the [`Session`] until training is done.
+pub fn init() -> Result<(Group, Session, Launch), Error> {
+    let launch = Launch::detect();
+    if launch.world_size <= 1 {
+        return Ok((
+            Group::single(),
+            Session {
+                #[cfg(feature = "mpi")]
+                _universe: None,
+            },
+            launch,
+        ));
+    }
+    #[cfg(feature = "mpi")]
+    {
+        let (group, universe) = backend::init(&launch)?;
+        Ok((
+            group,
+            Session {
+                _universe: Some(universe),
+            },
+            launch,
+        ))
+    }
+    #[cfg(not(feature = "mpi"))]
+    Err(Error::NotBuilt {
+        world_size: launch.world_size,
+        launcher: launch.launcher,
+    })
+}
