@@ -81,11 +81,9 @@ fn files_of(root: &Path) -> Vec<String> {
     out
 }
 
-#[test]
-fn two_mpi_ranks_train_what_one_process_trains_at_the_same_global_batch() {
-    let tmp = tempfile::tempdir().unwrap();
-    let world = tmp.path().join("world");
-    let synth = xtask(
+/// A synthetic world of 2 scenes x 2 keyframes in `world`.
+fn synth(world: &Path) {
+    let out = xtask(
         None,
         &[
             "synth",
@@ -93,15 +91,20 @@ fn two_mpi_ranks_train_what_one_process_trains_at_the_same_global_batch() {
             "2",
             "--keyframes-per-scene",
             "2",
-            "--val-every",
-            "3",
             "--image-scale",
             "0.25",
             "--out",
-            path(&world),
+            path(world),
         ],
     );
-    assert!(synth.status.success(), "{}", text(&synth));
+    assert!(out.status.success(), "{}", text(&out));
+}
+
+#[test]
+fn two_mpi_ranks_train_what_one_process_trains_at_the_same_global_batch() {
+    let tmp = tempfile::tempdir().unwrap();
+    let world = tmp.path().join("world");
+    synth(&world);
     let (one, two) = (tmp.path().join("one"), tmp.path().join("two"));
     let run = |ranks: Option<usize>, dir: &Path, batch: &str| {
         xtask(
@@ -167,21 +170,7 @@ fn two_mpi_ranks_train_what_one_process_trains_at_the_same_global_batch() {
 fn an_error_on_every_rank_stops_the_launch_with_the_rank_named() {
     let tmp = tempfile::tempdir().unwrap();
     let world = tmp.path().join("world");
-    let synth = xtask(
-        None,
-        &[
-            "synth",
-            "--scenes",
-            "2",
-            "--keyframes-per-scene",
-            "2",
-            "--image-scale",
-            "0.25",
-            "--out",
-            path(&world),
-        ],
-    );
-    assert!(synth.status.success(), "{}", text(&synth));
+    synth(&world);
     let t = std::time::Instant::now();
     let out = xtask(
         Some(2),
