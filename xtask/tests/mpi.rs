@@ -1,4 +1,4 @@
-//! Data-parallel pre-training through the binary under OpenMPI (built with `--features mpi`; CI runs it):
+//! Data-parallel pre-training through the binary under OpenMPI (built with `--features mpi`; `scripts/mpi-test.sh`):
 //! `mpirun -n 2 xtask pretrain` at a global batch of 2 (one keyframe per rank) trains what one process
 //! trains at batch 2, writes the same run folder from rank 0 only, and a launch that fails on every rank
 //! (a global batch of 3 on 2 ranks) stops with the rank named instead of hanging.
