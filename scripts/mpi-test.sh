@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Data-parallel pre-training under OpenMPI, 2 ranks against 1 process (xtask/tests/mpi.rs).
-# Not in .ci/run yet: rsmpi's bindgen build-dependency changes the features of shared crates (syn, libc, ...), so
-# this build recompiles most of the workspace (~25 min on a 2-core machine) on top of the test build.
+# Data-parallel pre-training and fine-tuning under OpenMPI, 2 ranks against 1 process (xtask/tests/mpi.rs); .ci/run
+# runs it after the workspace tests. The same workspace selection as `cargo test --workspace` keeps every shared
+# crate's features the same, so this build adds only the MPI crates and relinks xtask (calico-mpi's Cargo.toml
+# aligns syn's features for the rest).
 # Needs (Debian, as root): apt-get install openmpi-bin libopenmpi-dev libclang-dev
 set -euo pipefail
 cd "$(dirname "$0")/.."

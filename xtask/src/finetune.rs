@@ -24,7 +24,7 @@ use anyhow::Context;
 use calico_finetune::{EvalOutcome, Evaluation, FinetuneConfig, FinetuneSummary, Preset, Task};
 use calico_models::config::{DetectionHeadKind, Modality};
 use calico_models::lidar::LidarBackbone;
-use calico_train::{RunConfig, RunOptions};
+use calico_train::{Group, Observer, RunConfig, RunOptions, Silent};
 
 use crate::info::DatasetKind;
 use crate::pretrain::{SYNTHETIC_SCENES, builtin_world};
@@ -188,19 +188,31 @@ fn absolute(root: &Path, p: &Path) -> PathBuf {
     }
 }
 
-/// Runs `cargo xtask finetune`.
+/// Runs `cargo xtask finetune` (data-parallel under an MPI launcher).
 pub fn run(args: Args) -> anyhow::Result<()> {
+    crate::util::in_launched_group("fine-tuning", |group| run_in_group(args, group))
+}
+
+fn run_in_group(args: Args, group: &Group) -> anyhow::Result<()> {
     let root = crate::util::project_root();
     let t0 = Instant::now();
-    let mut bar = Bars::default();
+    let writer = group.is_writer();
+    let (mut bars, mut silent) = (Bars::default(), Silent);
+    let bar: &mut dyn Observer<()> = if writer { &mut bars } else { &mut silent };
+    let options = RunOptions {
+        group: group.clone(),
+        ..RunOptions::default()
+    };
     let evaluation = if args.skip_eval {
         Evaluation::Skip
     } else {
         Evaluation::Run
     };
     let summary = if let Some(run_dir) = &args.resume {
-        println!("resuming {}", run_dir.display());
-        calico_finetune::resume(run_dir, &RunOptions::default(), evaluation, &mut bar)
+        if writer {
+            println!("resuming {}", run_dir.display());
+        }
+        calico_finetune::resume(run_dir, &options, evaluation, bar)
             .with_context(|| format!("resuming {}", run_dir.display()))?
     } else {
         let cfg = args.config(&root)?;
@@ -210,7 +222,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         let synthetic = root.join("data").join("synthetic");
         let waymo_synthetic = root.join(calico_finetune::SYNTHETIC_WAYMO_ROOT);
-        if cfg.data.format == calico_data::DatasetKind::Waymo && cfg.data.root == waymo_synthetic {
+        if writer && cfg.data.format == calico_data::DatasetKind::Waymo && cfg.data.root == waymo_synthetic {
             let mut sim = builtin_world(&cfg.data.version);
             sim.scenes = SYNTHETIC_WAYMO_SEGMENTS;
             let wrote =
@@ -229,7 +241,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 );
             }
         }
-        if cfg.data.root == synthetic && cfg.data.format == calico_data::DatasetKind::NuScenes {
+        if writer && cfg.data.root == synthetic && cfg.data.format == calico_data::DatasetKind::NuScenes {
             let sim = builtin_world(&cfg.data.version);
             let wrote =
                 calico_sim::ensure_world(&sim, &synthetic, calico_data::DatasetKind::NuScenes, &|_| {})
@@ -241,26 +253,31 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 );
             }
         }
+        group.barrier()?; // the world is written before any rank reads it
         let run_dir = args
             .out
             .clone()
             .unwrap_or_else(|| root.join("runs").join(cfg.run_name()));
-        println!(
-            "run folder {} ({}, task {}, {:?}, fraction {}, init {}, seed {}, {} compute threads)",
-            run_dir.display(),
-            cfg.data.format.name(),
-            cfg.task.name(),
-            cfg.modality(),
-            cfg.fraction,
-            cfg.init_name(),
-            cfg.seed,
-            calico_pretrain::compute_threads()
-        );
-        calico_finetune::run(&cfg, &run_dir, &RunOptions::default(), evaluation, &mut bar)
+        if writer {
+            println!(
+                "run folder {} ({}, task {}, {:?}, fraction {}, init {}, seed {}, {} compute threads)",
+                run_dir.display(),
+                cfg.data.format.name(),
+                cfg.task.name(),
+                cfg.modality(),
+                cfg.fraction,
+                cfg.init_name(),
+                cfg.seed,
+                calico_pretrain::compute_threads()
+            );
+        }
+        calico_finetune::run(&cfg, &run_dir, &options, evaluation, bar)
             .with_context(|| format!("fine-tuning into {}", run_dir.display()))?
     };
-    bar.finish();
-    report(&summary, t0.elapsed().as_secs_f64());
+    bars.finish();
+    if writer {
+        report(&summary, t0.elapsed().as_secs_f64());
+    }
     Ok(())
 }
 

@@ -62,6 +62,20 @@ fn main() -> anyhow::Result<()> {
         unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
     }
     let cli = Cli::parse();
+    let name = match &cli.command {
+        Command::Pretrain(_) | Command::Finetune(_) => None,
+        Command::Synth(_) => Some("synth"),
+        Command::Info(_) => Some("info"),
+        Command::Cluster(_) => Some("cluster"),
+        Command::Pool(_) => Some("pool"),
+        Command::Eval(_) => Some("eval"),
+        Command::Table(_) => Some("table"),
+        Command::Attack(_) => Some("attack"),
+        Command::Corrupt(_) => Some("corrupt"),
+    };
+    if let Some(name) = name {
+        util::single_process(name)?;
+    }
     match cli.command {
         Command::Pretrain(args) => pretrain::run(args),
         Command::Synth(args) => synth::run(args),

@@ -184,23 +184,7 @@ impl Args {
 
 /// Runs `cargo xtask pretrain` (data-parallel under an MPI launcher).
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let (group, _mpi, launch) = calico_mpi::init()?;
-    if !group.is_single() && group.is_writer() {
-        println!(
-            "data-parallel pre-training on {} ranks ({} backend, launched by {})",
-            group.world_size(),
-            group.backend(),
-            launch.launcher
-        );
-    }
-    let result = run_in_group(args, &group);
-    if let Err(e) = &result
-        && !group.is_single()
-    {
-        eprintln!("rank {} of {}: error: {e:#}", group.rank(), group.world_size());
-        group.abort(1);
-    }
-    result
+    crate::util::in_launched_group("pre-training", |group| run_in_group(args, group))
 }
 
 fn run_in_group(args: Args, group: &Group) -> anyhow::Result<()> {

@@ -20,3 +20,45 @@ pub fn parse_args<A: clap::Args>(argv: &[&str]) -> Result<A, clap::Error> {
     let matches = A::augment_args(clap::Command::new("xtask")).try_get_matches_from(argv)?;
     A::from_arg_matches(&matches)
 }
+
+/// Runs `job` on the data-parallel group that the launcher started (`mpirun`, `srun`; a group of one without
+/// a launcher): on several ranks rank 0 first prints one line naming `what`, the world size, the backend and
+/// the launcher; an error on any rank is printed with its rank and stops every rank (`MPI_Abort`), so that no
+/// rank waits forever in a collective.
+pub fn in_launched_group(
+    what: &str,
+    job: impl FnOnce(&calico_train::Group) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    let (group, _mpi, launch) = calico_mpi::init()?;
+    if !group.is_single() && group.is_writer() {
+        println!(
+            "data-parallel {what} on {} ranks ({} backend, launched by {})",
+            group.world_size(),
+            group.backend(),
+            launch.launcher
+        );
+    }
+    let result = job(&group);
+    if let Err(e) = &result
+        && !group.is_single()
+    {
+        eprintln!("rank {} of {}: error: {e:#}", group.rank(), group.world_size());
+        group.abort(1);
+    }
+    result
+}
+
+/// Refuses a subcommand that runs in one process when a launcher started several (every copy would write
+/// the same files).
+pub fn single_process(command: &str) -> anyhow::Result<()> {
+    let launch = calico_mpi::Launch::detect();
+    if launch.world_size > 1 {
+        anyhow::bail!(
+            "`xtask {command}` runs in one process, but {} started {} ranks; only `pretrain` and `finetune` \
+             train data-parallel",
+            launch.launcher,
+            launch.world_size
+        );
+    }
+    Ok(())
+}

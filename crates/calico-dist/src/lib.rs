@@ -42,6 +42,8 @@ pub mod testing;
 
 use std::ops::Range;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
 
 pub use error::{Error, Result};
 
@@ -106,7 +108,11 @@ impl Collective for Single {
 
 /// The process group a run trains in.
 #[derive(Clone)]
-pub struct Group(Arc<dyn Collective>);
+pub struct Group {
+    backend: Arc<dyn Collective>,
+    /// Nanoseconds this rank has spent in collectives (shared by the clones).
+    busy_ns: Arc<AtomicU64>,
+}
 
 impl std::fmt::Debug for Group {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -137,32 +143,50 @@ impl PartialEq for Group {
 impl Group {
     /// One process ([`Single`]).
     pub fn single() -> Self {
-        Group(Arc::new(Single))
+        Group::new(Arc::new(Single))
     }
 
     /// The group of a backend.
     pub fn new(backend: Arc<dyn Collective>) -> Self {
-        Group(backend)
+        Group {
+            backend,
+            busy_ns: Arc::new(AtomicU64::new(0)),
+        }
     }
 
     /// The backend.
     pub fn collective(&self) -> &dyn Collective {
-        self.0.as_ref()
+        self.backend.as_ref()
+    }
+
+    /// Seconds this rank has spent in the group's collectives so far (every clone of the group counts; waiting
+    /// for the slowest rank is included): a trainer reads it before and after a step for the step's share.
+    pub fn collective_s(&self) -> f64 {
+        self.busy_ns.load(Ordering::Relaxed) as f64 * 1e-9
+    }
+
+    /// Runs one collective of the backend, counting its time.
+    fn timed<T>(&self, op: impl FnOnce(&dyn Collective) -> T) -> T {
+        let t = Instant::now();
+        let out = op(self.backend.as_ref());
+        let ns = u64::try_from(t.elapsed().as_nanos()).unwrap_or(u64::MAX);
+        self.busy_ns.fetch_add(ns, Ordering::Relaxed);
+        out
     }
 
     /// This process's rank.
     pub fn rank(&self) -> usize {
-        self.0.rank()
+        self.backend.rank()
     }
 
     /// Ranks in the group.
     pub fn world_size(&self) -> usize {
-        self.0.world_size()
+        self.backend.world_size()
     }
 
     /// The backend's name.
     pub fn backend(&self) -> &'static str {
-        self.0.backend()
+        self.backend.backend()
     }
 
     /// Whether the group is one process.
@@ -192,7 +216,7 @@ impl Group {
         if self.is_single() {
             return Ok(());
         }
-        self.0.all_reduce_sum(buf)
+        self.timed(|c| c.all_reduce_sum(buf))
     }
 
     /// [`Collective::all_reduce_sum_f64`].
@@ -200,7 +224,7 @@ impl Group {
         if self.is_single() {
             return Ok(());
         }
-        self.0.all_reduce_sum_f64(buf)
+        self.timed(|c| c.all_reduce_sum_f64(buf))
     }
 
     /// The mean of `value` over the ranks.
@@ -213,10 +237,10 @@ impl Group {
     /// Rank `root`'s `buf` on every rank.
     pub fn broadcast_f32(&self, buf: &mut [f32], root: usize) -> Result<()> {
         if self.is_single() {
-            return self.0.broadcast(&mut [], root);
+            return self.timed(|c| c.broadcast(&mut [], root));
         }
         let mut bytes: Vec<u8> = buf.iter().flat_map(|v| v.to_le_bytes()).collect();
-        self.0.broadcast(&mut bytes, root)?;
+        self.timed(|c| c.broadcast(&mut bytes, root))?;
         for (v, b) in buf.iter_mut().zip(bytes.chunks_exact(4)) {
             *v = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
         }
@@ -226,18 +250,18 @@ impl Group {
     /// Rank `root`'s `value` on every rank.
     pub fn broadcast_u64(&self, value: u64, root: usize) -> Result<u64> {
         let mut bytes = value.to_le_bytes();
-        self.0.broadcast(&mut bytes, root)?;
+        self.timed(|c| c.broadcast(&mut bytes, root))?;
         Ok(u64::from_le_bytes(bytes))
     }
 
     /// [`Collective::barrier`].
     pub fn barrier(&self) -> Result<()> {
-        self.0.barrier()
+        self.timed(|c| c.barrier())
     }
 
     /// [`Collective::abort`].
     pub fn abort(&self, code: i32) -> ! {
-        self.0.abort(code)
+        self.backend.abort(code)
     }
 }
 
@@ -245,6 +269,21 @@ impl Group {
 mod tests {
     use super::*;
     use crate::testing::ThreadGroup;
+
+    #[test]
+    fn time_in_collectives_is_counted_by_every_clone() {
+        let waited = ThreadGroup::run(2, |g| -> Result<_> {
+            let clone = g.clone();
+            if g.rank() == 1 {
+                std::thread::sleep(std::time::Duration::from_millis(50));
+            }
+            clone.barrier()?;
+            Ok(g.collective_s())
+        })
+        .unwrap();
+        assert!(waited[0] >= 0.04, "rank 0 waited {} s for rank 1", waited[0]);
+        assert_eq!(Group::single().collective_s(), 0.0);
+    }
 
     #[test]
     fn shards_cover_the_global_batch_in_rank_order() {

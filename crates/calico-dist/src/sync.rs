@@ -46,6 +46,25 @@ pub fn current() -> Option<Group> {
     CURRENT.with(|c| c.borrow().as_ref().filter(|g| !g.is_single()).cloned())
 }
 
+/// Counts that normalise a loss (mmdet3d's `avg_factor`: the positives, the heatmap peaks), summed over the
+/// ranks of the group installed on this thread, and the number of ranks: `(local, 1.0)` with no group.
+///
+/// Losses normalised by a count of the batch they see are not data-parallel as they stand: each rank would
+/// divide by its own share's count. A rank that divides its share's loss sum by `f(total) / ranks` instead
+/// (`f` the count's floor, e.g. `max(·, 1)`) has a loss whose gradient, averaged over the ranks as the
+/// trainer does, is that of one process dividing the global batch's sum by `f(total)`. Every rank must call
+/// this the same number of times in the same order (it is a collective).
+pub fn global_counts<const K: usize>(local: [f64; K]) -> crate::Result<([f64; K], f64)> {
+    match current() {
+        None => Ok((local, 1.0)),
+        Some(group) => {
+            let mut total = local;
+            group.all_reduce_f64(&mut total)?;
+            Ok((total, group.world_size() as f64))
+        }
+    }
+}
+
 /// The element-wise sum of `x` over the ranks of `group` (f32 or f64, any shape, any device: other devices
 /// go through the host), differentiable: the backward is the sum over the ranks of the gradient.
 pub fn all_reduce(x: &Tensor, group: &Group) -> candle_core::Result<Tensor> {
@@ -136,6 +155,22 @@ mod tests {
             assert_eq!(g, vec![36.0, 72.0]);
         }
         assert!(current().is_none(), "no group outside the guard");
+    }
+
+    #[test]
+    fn counts_are_summed_over_the_installed_group_only() {
+        let counts = ThreadGroup::run(2, |g| -> crate::Result<([f64; 2], f64, [f64; 2], f64)> {
+            let r = g.rank() as f64;
+            let (alone, one) = global_counts([r, 1.0])?;
+            let _guard = install(&g);
+            let (total, ranks) = global_counts([r + 1.0, 10.0 * r])?;
+            Ok((alone, one, total, ranks))
+        })
+        .unwrap_or_else(|e| panic!("{e}"));
+        for (rank, (alone, one, total, ranks)) in counts.into_iter().enumerate() {
+            assert_eq!((alone, one), ([rank as f64, 1.0], 1.0));
+            assert_eq!((total, ranks), ([3.0, 10.0], 2.0));
+        }
     }
 
     #[test]

@@ -297,22 +297,40 @@ pub fn build_batch<S: LabelSource>(
     cfg: &FinetuneConfig,
     step: u64,
 ) -> Result<TrainBatch> {
+    build_shard(data, cfg, step, 0..cfg.train.batch_size)
+}
+
+/// Builds positions `shard` of the batch of step `step` (a data-parallel rank's share): the same keyframes,
+/// augmentations and point order as those positions of [`build_batch`]'s batch, since every sample's
+/// generator is drawn from the batch generator in global position order.
+pub fn build_shard<S: LabelSource>(
+    data: &FinetuneData<S>,
+    cfg: &FinetuneConfig,
+    step: u64,
+    shard: std::ops::Range<usize>,
+) -> Result<TrainBatch> {
     let b = cfg.train.batch_size;
+    if shard.start >= shard.end || shard.end > b {
+        return Err(Error::InvalidArgument(format!(
+            "positions {shard:?} are not a share of a batch of {b}"
+        )));
+    }
     let per_epoch = steps_per_epoch(data.len(), b)?;
     let (epoch, index) = (step / per_epoch, step % per_epoch);
     let order = epoch_order(cfg.seed, epoch, data.len());
     let start = index as usize * b;
-    let ids: Vec<usize> = order[start..start + b].to_vec();
     let mut rng = batch_rng(cfg.seed, epoch, index);
-    let seeds: Vec<u64> = ids.iter().map(|_| rng.next_u64()).collect();
+    let seeds: Vec<u64> = (0..b).map(|_| rng.next_u64()).collect();
+    let ids: Vec<usize> = order[start + shard.start..start + shard.end].to_vec();
     let items: Vec<TrainItem> = ids
         .par_iter()
-        .zip(&seeds)
+        .zip(&seeds[shard.clone()])
         .map(|(&i, &s)| train_item(data, cfg, i, s))
         .collect::<Result<_>>()?;
-    let mut tokens = Vec::with_capacity(b);
-    let mut points = Vec::with_capacity(b);
-    let mut boxes = Vec::with_capacity(b);
+    let n = ids.len();
+    let mut tokens = Vec::with_capacity(n);
+    let mut points = Vec::with_capacity(n);
+    let mut boxes = Vec::with_capacity(n);
     let mut map: Option<Vec<f32>> = None;
     let mut images: Vec<SampleImages> = Vec::new();
     for it in items {
@@ -333,7 +351,7 @@ pub fn build_batch<S: LabelSource>(
             tokens,
             points,
             images: ImageBatch::stack(images)?,
-            lidar_order: lidar_order(cfg.seed, epoch, index),
+            lidar_order: lidar_order(cfg.seed, epoch, index).from_position(shard.start),
         },
         boxes,
         map,

@@ -14,7 +14,7 @@ use candle_core::Tensor;
 use serde::Serialize;
 
 use crate::config::FinetuneConfig;
-use crate::data::{FinetuneData, TrainBatch, batch_rng, build_batch, schedule_steps};
+use crate::data::{FinetuneData, TrainBatch, batch_rng, build_shard, schedule_steps};
 use crate::error::{Error, Result};
 use crate::model::{InitReport, Network, load_init};
 use crate::predict::{EvalOutcome, FinetunedModel};
@@ -74,14 +74,6 @@ pub fn run(
     observer: &mut dyn Observer<()>,
 ) -> Result<FinetuneSummary> {
     cfg.validate()?;
-    if !options.group.is_single() {
-        return Err(calico_train::Error::NotDataParallel {
-            what: "fine-tuning",
-            world: options.group.world_size(),
-            reason: "its detection losses are normalised by the positives of the local batch (pending: issue 26)",
-        }
-        .into());
-    }
     let open = OpenRun::open(run_dir, cfg, RunKind::Finetuning, options, FinetuneConfig::load)?;
     let data = FinetuneData::open_any(cfg)?;
     let scenes = data.scene_names();
@@ -102,6 +94,10 @@ pub fn run(
         key: "task",
         name: cfg.task.name().to_string(),
     };
+    let shard = options
+        .group
+        .shard(cfg.train.batch_size)
+        .map_err(calico_train::Error::from)?;
     let phase = Phase::new(run_dir, tag, per_epoch, total, &rng_at, &options.group)?;
     let net = Network::new(cfg)?;
     let mut opt = AdamW::new(&net.varmap, cfg.train.optim.clone())?;
@@ -145,7 +141,7 @@ pub fn run(
         feed,
         &net.varmap,
         &mut opt,
-        |step| build_batch(&data, cfg, step),
+        |step| build_shard(&data, cfg, step, shard.clone()),
         |opt, step, batch| train_step(cfg, total, &net, opt, batch, step, options),
         |rec| observer.step(rec),
     )?;
@@ -158,13 +154,14 @@ pub fn run(
                 observer.message(&format!(
                     "precise BN: recalibrating the running statistics on {n} training batches"
                 ));
-                recalibrate_bn(cfg, &data, &net, phase.precise_bn_steps(n))?;
+                recalibrate_bn(cfg, &data, &net, phase.precise_bn_steps(n), shard.clone())?;
             }
             Ok::<(), Error>(())
         })?;
     }
     let (mut metrics, mut eval_wall_s) = (None, 0.0);
-    if !stopped && evaluation == Evaluation::Run {
+    // Rank 0 evaluates (and writes the metrics); the other ranks are done.
+    if !stopped && evaluation == Evaluation::Run && options.group.is_writer() {
         let t = Instant::now();
         observer.message("evaluating");
         let model = FinetunedModel::from_parts(cfg.clone(), net, phase.final_path());
@@ -248,22 +245,23 @@ fn train_step(
         epoch: batch.epoch,
         loss,
         stats,
-        keyframes: batch.keyframes.len(),
+        keyframes: cfg.train.batch_size,
         extra: (),
     })
 }
 
-/// Precise BN after the last step: the batches of `steps` forwarded in training mode under
-/// [`calico_models::nn::recalibrate_batch_norm`].
+/// Precise BN after the last step: this rank's share of the batches of `steps` forwarded in training mode
+/// under [`calico_models::nn::recalibrate_batch_norm`] (synchronised over the ranks by the phase).
 fn recalibrate_bn(
     cfg: &FinetuneConfig,
     data: &FinetuneData,
     net: &Network,
     steps: std::ops::Range<u64>,
+    shard: std::ops::Range<usize>,
 ) -> Result<()> {
     let n = (steps.end - steps.start) as usize;
     calico_models::nn::recalibrate_batch_norm(n, |k| -> Result<()> {
-        let batch = build_batch(data, cfg, steps.start + k as u64)?;
+        let batch = build_shard(data, cfg, steps.start + k as u64, shard.clone())?;
         net.forward(&batch.input, true)?;
         Ok(())
     })

@@ -611,3 +611,84 @@ fn one_fusion_step_is_the_same_fused_and_generic() {
     let missing = cmp.without_gradient();
     assert!(missing.is_empty(), "no gradient for {missing:?}");
 }
+
+/// Data parallel: a LiDAR detection fine-tune (two steps at a global batch of 2, one precise-BN batch) on two
+/// ranks of an in-process group, one keyframe each, trains what one process trains at batch 2, with either
+/// head: their loss normalisers (positives, heatmap peaks, regression targets) are counted over the global
+/// batch. The ranks run BatchNorm's generic code (SyncBN bypasses the fused kernel), so the yardstick is the
+/// spread between two one-process runs on the fused and the generic op paths: each figure (first and second
+/// loss, first and second gradient norm, final weights, L2) of the ranks must be within 4x that spread of the
+/// fused one-process run, or within 1e-5 (losses) / 1e-4 (the rest); a per-rank normaliser would miss the
+/// losses by tens of percent. Rank 0 writes the files one process writes. Figures: docs/results/data-parallel.md.
+#[test]
+fn two_ranks_fine_tune_what_one_process_fine_tunes_at_the_same_global_batch() {
+    for head in [DetectionHeadKind::CenterPoint, DetectionHeadKind::TransFusion] {
+        let mut cfg = small(Task::Detection, Modality::Lidar);
+        cfg.set_detection_head(Preset::Tiny, head);
+        cfg.train.max_steps = Some(2);
+        cfg.train.precise_bn_batches = 1;
+        cfg.validate().unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let [one, generic, two] = ["one", "generic", "two"].map(|n| tmp.path().join(n));
+        let skip = calico_finetune::Evaluation::Skip;
+        calico_finetune::run(&cfg, &one, &RunOptions::default(), skip, &mut Silent).unwrap();
+        calico_ops::with_ops_mode(calico_ops::OpsMode::Generic, || {
+            calico_finetune::run(&cfg, &generic, &RunOptions::default(), skip, &mut Silent)
+        })
+        .unwrap();
+        calico_dist::testing::ThreadGroup::run(2, |group| {
+            let options = RunOptions {
+                group,
+                ..RunOptions::default()
+            };
+            calico_finetune::run(&cfg, &two, &options, skip, &mut Silent).map_err(|e| {
+                calico_dist::Error::Collective {
+                    op: "test run",
+                    reason: e.to_string(),
+                }
+            })
+        })
+        .unwrap();
+        // [first loss, second loss, first gradient norm, second gradient norm] of a run.
+        let figures = |d: &Path| -> Vec<f64> {
+            let log = calico_train::MetricsLog::read_all(&d.join("metrics.jsonl")).unwrap();
+            assert_eq!(log.len(), 2, "{head:?}: {}", d.display());
+            ["loss", "grad_norm"]
+                .iter()
+                .flat_map(|k| log.iter().map(|l| l[*k].as_f64().unwrap()).collect::<Vec<_>>())
+                .collect()
+        };
+        let ckpt = |d: &Path| d.join("checkpoints/final.safetensors");
+        let weights =
+            |d: &Path| calico_testkit::runs::relative_weight_difference(&ckpt(&one), &ckpt(d)).unwrap();
+        let rel = |x: f64, y: f64| (x - y).abs() / x.abs();
+        let (base, path_spread, ranks) = (figures(&one), figures(&generic), figures(&two));
+        let names = [
+            "first loss",
+            "second loss",
+            "first gradient norm",
+            "second gradient norm",
+        ];
+        for (k, name) in names.iter().enumerate() {
+            let (spread, apart) = (rel(base[k], path_spread[k]), rel(base[k], ranks[k]));
+            let floor: f64 = if k < 2 { 1e-5 } else { 1e-4 };
+            eprintln!("{head:?} {name}: ranks {apart:.1e} from one process; fused vs generic {spread:.1e}");
+            assert!(
+                apart <= floor.max(4.0 * spread),
+                "{head:?} {name}: {base:?} vs {ranks:?}"
+            );
+        }
+        let (spread, apart) = (weights(&generic), weights(&two));
+        eprintln!(
+            "{head:?} final weights: ranks {apart:.1e} from one process; fused vs generic {spread:.1e}"
+        );
+        assert!(
+            apart <= 1e-4_f64.max(4.0 * spread),
+            "{head:?}: final weights {apart:e} apart"
+        );
+        assert_eq!(
+            calico_testkit::runs::files_under(&one).unwrap(),
+            calico_testkit::runs::files_under(&two).unwrap()
+        );
+    }
+}

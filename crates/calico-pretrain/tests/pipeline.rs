@@ -10,6 +10,7 @@ use calico_pretrain::{
     Error, Method, PhaseOutcome, Preset, PretrainConfig, PretrainData, RunOptions, RunSummary, Silent, Stage,
     build_batch,
 };
+use calico_testkit::runs::{checkpoint_weights, files_under, relative_weight_difference};
 use calico_train::LoadedCheckpoint;
 use candle_core::Device;
 
@@ -70,17 +71,6 @@ fn config(method: Method) -> PretrainConfig {
     }
 }
 
-fn model_weights(path: &Path) -> Vec<(String, Vec<f32>)> {
-    let tensors = candle_core::safetensors::load(path, &Device::Cpu).unwrap();
-    let mut out: Vec<(String, Vec<f32>)> = tensors
-        .into_iter()
-        .filter(|(k, _)| k.starts_with("model."))
-        .map(|(k, t)| (k, t.flatten_all().unwrap().to_vec1::<f32>().unwrap()))
-        .collect();
-    out.sort_by(|a, b| a.0.cmp(&b.0));
-    out
-}
-
 fn run_dir(name: &str) -> (tempfile::TempDir, PathBuf) {
     let t = tempfile::tempdir().unwrap();
     let p = t.path().join(name);
@@ -121,7 +111,7 @@ fn calico_runs_prc_then_rad_and_writes_the_run_folder() {
     assert!(dir.join("losses.png").exists() && dir.join("summary.json").exists());
     assert_eq!(PretrainConfig::load(&dir.join("config.toml")).unwrap(), cfg);
     // The RAD checkpoint holds the camera student only; the teacher is not trained or saved.
-    let rad = model_weights(&s.stages[1].checkpoint);
+    let rad = checkpoint_weights(&s.stages[1].checkpoint).unwrap();
     assert!(rad.iter().any(|(k, _)| k.starts_with("model.encoders.camera.")));
     assert!(rad.iter().all(|(k, _)| !k.starts_with("model.encoders.lidar.")));
     // A second run into the same folder is refused.
@@ -220,12 +210,12 @@ fn resume_equals_straight(cfg: &PretrainConfig) -> (tempfile::TempDir, PathBuf) 
         (first.stages[0].outcome, first.stages[0].end_step),
         (PhaseOutcome::Stopped, 2)
     );
-    let halfway = model_weights(&first.stages[0].checkpoint);
+    let halfway = checkpoint_weights(&first.stages[0].checkpoint).unwrap();
     let resumed = calico_pretrain::resume(&split, &RunOptions::default(), &mut Silent).unwrap();
     assert_eq!((resumed.stages[0].start_step, resumed.stages[0].end_step), (2, 4));
 
-    let a = model_weights(&s.stages[0].checkpoint);
-    let b = model_weights(&resumed.stages[0].checkpoint);
+    let a = checkpoint_weights(&s.stages[0].checkpoint).unwrap();
+    let b = checkpoint_weights(&resumed.stages[0].checkpoint).unwrap();
     assert_eq!(a.len(), b.len());
     assert!(a == b, "resumed weights differ from the uninterrupted run");
     assert!(a != halfway, "the last two steps changed nothing");
@@ -282,7 +272,7 @@ fn a_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint() {
         ..RunOptions::default()
     };
     let s = calico_pretrain::run(&cfg, &clean, &stop, &mut Silent).unwrap();
-    assert!(model_weights(&last) == model_weights(&s.stages[0].checkpoint));
+    assert!(checkpoint_weights(&last).unwrap() == checkpoint_weights(&s.stages[0].checkpoint).unwrap());
 }
 
 #[test]
@@ -323,7 +313,10 @@ fn batches_do_not_depend_on_the_number_of_workers() {
     };
     let sa = calico_pretrain::run(&prc_one, &da, &RunOptions::default(), &mut Silent).unwrap();
     let sb = calico_pretrain::run(&prc_three, &db, &RunOptions::default(), &mut Silent).unwrap();
-    assert!(model_weights(&sa.stages[0].checkpoint) == model_weights(&sb.stages[0].checkpoint));
+    assert!(
+        checkpoint_weights(&sa.stages[0].checkpoint).unwrap()
+            == checkpoint_weights(&sb.stages[0].checkpoint).unwrap()
+    );
 }
 
 #[test]
@@ -447,7 +440,7 @@ fn voxelnet_pretrains_with_prc_and_teaches_rad_through_its_frozen_copy() {
     let (_t, dir, s) = calico_takes_two_steps_per_stage(&cfg, "calico-voxelnet");
     // PRC trained the sparse encoder under BEVFusion's keys; RAD's teacher is rebuilt from it (a pillar teacher
     // would not find these tensors), and encoders.json exports it with its VoxelNet config.
-    let prc = model_weights(&s.stages[0].checkpoint);
+    let prc = checkpoint_weights(&s.stages[0].checkpoint).unwrap();
     let lidar: Vec<&str> = prc
         .iter()
         .map(|(k, _)| k.as_str())
@@ -465,7 +458,8 @@ fn voxelnet_pretrains_with_prc_and_teaches_rad_through_its_frozen_copy() {
     let part = exports.part("encoders.lidar.").unwrap();
     assert_eq!(part.config["backbone"], "voxelnet");
     assert!(
-        model_weights(&s.stages[1].checkpoint)
+        checkpoint_weights(&s.stages[1].checkpoint)
+            .unwrap()
             .iter()
             .all(|(k, _)| !k.starts_with("model.encoders.lidar."))
     );
@@ -487,7 +481,7 @@ fn a_voxelnet_stage_stopped_and_resumed_equals_an_uninterrupted_one() {
     assert_eq!(order(1), order(1));
     assert_ne!(order(1), order(2));
     let (_b, split) = resume_equals_straight(&cfg);
-    let weights = model_weights(&split.join("prc/checkpoints/final.safetensors"));
+    let weights = checkpoint_weights(&split.join("prc/checkpoints/final.safetensors")).unwrap();
     assert!(
         weights
             .iter()
@@ -511,40 +505,6 @@ fn a_voxelnet_backbone_without_its_section_is_refused_with_the_flag_to_use() {
     );
 }
 
-/// The L2 norm of the difference of all `model.*` tensors of two checkpoints over the L2 norm of the first's.
-fn relative_weight_difference(a: &Path, b: &Path) -> f64 {
-    let (wa, wb) = (model_weights(a), model_weights(b));
-    assert_eq!(
-        wa.iter().map(|w| &w.0).collect::<Vec<_>>(),
-        wb.iter().map(|w| &w.0).collect::<Vec<_>>()
-    );
-    let (mut diff, mut norm) = (0f64, 0f64);
-    for ((_, x), (_, y)) in wa.iter().zip(&wb) {
-        for (p, q) in x.iter().zip(y) {
-            diff += f64::from(p - q).powi(2);
-            norm += f64::from(*p).powi(2);
-        }
-    }
-    (diff / norm.max(1e-30)).sqrt()
-}
-
-/// Files of a run folder, relative to it, sorted.
-fn files_of(root: &Path) -> Vec<PathBuf> {
-    fn walk(dir: &Path, root: &Path, out: &mut Vec<PathBuf>) {
-        for e in std::fs::read_dir(dir).unwrap() {
-            let p = e.unwrap().path();
-            match p.is_dir() {
-                true => walk(&p, root, out),
-                false => out.push(p.strip_prefix(root).unwrap().to_path_buf()),
-            }
-        }
-    }
-    let mut out = Vec::new();
-    walk(root, root, &mut out);
-    out.sort();
-    out
-}
-
 /// Data parallel: CALICO (PRC, then RAD on the PRC teacher; two steps each at a global batch of 2, precise BN)
 /// on two ranks of an in-process group, one keyframe each, trains what one process trains on both. PRC's first
 /// step's loss agrees to 1e-5 and its gradient norm to 1e-4 (this network's f32 rounding floor: its ReLUs and
@@ -559,18 +519,7 @@ fn two_ranks_at_batch_one_train_what_one_process_trains_at_batch_two() {
     let (_t1, one) = run_dir("one");
     let whole = calico_pretrain::run(&cfg, &one, &RunOptions::default(), &mut Silent).unwrap();
     let (_t2, two) = run_dir("two");
-    let ranks = calico_dist::testing::ThreadGroup::run(2, |group| {
-        let options = RunOptions {
-            group,
-            ..RunOptions::default()
-        };
-        calico_pretrain::run(&cfg, &two, &options, &mut Silent).map_err(|e| calico_dist::Error::Collective {
-            op: "test run",
-            reason: e.to_string(),
-        })
-    })
-    .unwrap();
-    assert_eq!(ranks.len(), 2);
+    let rank0 = on_ranks(2, |o| calico_pretrain::run(&cfg, &two, o, &mut Silent));
     let logged = |d: &Path, key: &str| -> Vec<f64> {
         calico_train::MetricsLog::read_all(&d.join("metrics.jsonl"))
             .unwrap()
@@ -578,13 +527,13 @@ fn two_ranks_at_batch_one_train_what_one_process_trains_at_batch_two() {
             .map(|l| l[key].as_f64().unwrap())
             .collect()
     };
-    for (k, (a, b)) in whole.stages.iter().zip(&ranks[0].stages).enumerate() {
+    for (k, (a, b)) in whole.stages.iter().zip(&rank0.stages).enumerate() {
         let first = if k == 0 { [1e-5, 1e-4] } else { [1e-3, 1e-3] };
         let rel = |x: f64, y: f64| (x - y).abs() / x.abs();
         let (la, lb) = (logged(&a.dir, "loss"), logged(&b.dir, "loss"));
         let (ga, gb) = (logged(&a.dir, "grad_norm"), logged(&b.dir, "grad_norm"));
         assert_eq!((la.len(), lb.len()), (2, 2), "{}", a.name);
-        let weights = relative_weight_difference(&a.checkpoint, &b.checkpoint);
+        let weights = relative_weight_difference(&a.checkpoint, &b.checkpoint).unwrap();
         eprintln!(
             "{}: losses {la:?} vs {lb:?}, gradient norms {ga:?} vs {gb:?}, final weights {weights:e} apart (L2, relative)",
             a.name
@@ -619,5 +568,66 @@ fn two_ranks_at_batch_one_train_what_one_process_trains_at_batch_two() {
         );
         assert!(weights <= 1e-3, "{}: final weights {weights:e} apart", a.name);
     }
-    assert_eq!(files_of(&one), files_of(&two));
+    assert_eq!(files_under(&one).unwrap(), files_under(&two).unwrap());
+}
+
+/// Runs `job` on `world` ranks of an in-process group (rank 0's result; a single process when `world` is 1).
+fn on_ranks(
+    world: usize,
+    job: impl Fn(&RunOptions) -> calico_pretrain::Result<RunSummary> + Sync,
+) -> RunSummary {
+    if world == 1 {
+        return job(&RunOptions::default()).unwrap();
+    }
+    let mut ranks = calico_dist::testing::ThreadGroup::run(world, |group| {
+        let options = RunOptions {
+            group,
+            ..RunOptions::default()
+        };
+        job(&options).map_err(|e| calico_dist::Error::Collective {
+            op: "test run",
+            reason: e.to_string(),
+        })
+    })
+    .unwrap();
+    ranks.swap_remove(0)
+}
+
+/// Resume across world sizes: a PRC run at a global batch of 2 stopped after 2 of its 4 steps on two ranks
+/// and resumed in one process (and one stopped in one process and resumed on two ranks) ends where an
+/// uninterrupted one-process run ends, to the data-parallel tolerance of the test above (1e-3 of the
+/// weights, L2), with one continuous log: checkpoints hold nothing that depends on the number of ranks.
+#[test]
+fn a_run_stopped_on_two_ranks_resumes_in_one_process_and_the_other_way_round() {
+    let cfg = config(Method::Prc).with_overrides(&["prc.epochs=2"]).unwrap();
+    let (_t, straight) = run_dir("straight");
+    let whole = on_ranks(1, |o| calico_pretrain::run(&cfg, &straight, o, &mut Silent));
+    assert_eq!(whole.stages[0].end_step, 4);
+    for (first, then) in [(2, 1), (1, 2)] {
+        let (_t, split) = run_dir(&format!("split-{first}-{then}"));
+        let stopped = on_ranks(first, |o| {
+            let stop = RunOptions {
+                stop_at_step: Some(2),
+                ..o.clone()
+            };
+            calico_pretrain::run(&cfg, &split, &stop, &mut Silent)
+        });
+        assert!(stopped.stopped, "{first} then {then}");
+        let resumed = on_ranks(then, |o| calico_pretrain::resume(&split, o, &mut Silent));
+        let stage = &resumed.stages[0];
+        assert_eq!((stage.start_step, stage.end_step), (2, 4), "{first} then {then}");
+        let steps: Vec<u64> = calico_train::MetricsLog::read_all(&split.join("prc/metrics.jsonl"))
+            .unwrap()
+            .iter()
+            .map(|l| l["step"].as_u64().unwrap())
+            .collect();
+        assert_eq!(steps, vec![1, 2, 3, 4], "{first} then {then}");
+        let weights = relative_weight_difference(&whole.stages[0].checkpoint, &stage.checkpoint).unwrap();
+        eprintln!("{first} rank(s) then {then}: final weights {weights:e} from the uninterrupted run");
+        assert!(
+            weights <= 1e-3,
+            "{first} then {then}: final weights {weights:e} apart"
+        );
+        assert_eq!(files_under(&straight).unwrap(), files_under(&split).unwrap());
+    }
 }

@@ -16,6 +16,14 @@ pub enum Error {
         /// The exit status and the end of its output, or why it could not start.
         reason: String,
     },
+    /// A checkpoint cannot be read, or does not match the one it is compared with.
+    #[error("checkpoint {path}: {reason}")]
+    Checkpoint {
+        /// The checkpoint file.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
     /// A requirement cannot be used as asked (an unzipped wheel must be pinned `name==version`).
     #[error("requirement `{requirement}` of {venv}: {reason}")]
     Requirement {

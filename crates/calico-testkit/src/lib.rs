@@ -1,4 +1,5 @@
-//! Test support for calico's opt-in oracle tests: pinned Python virtualenvs under `target/py`, created once.
+//! Test support: pinned Python virtualenvs under `target/py` for the opt-in oracle tests (created once), and
+//! comparisons of training runs.
 //!
 //! # Overview
 //! - [`PythonEnv`]: a named virtualenv (`<target>/py/<name>`) with pinned `pip` requirements, optional
@@ -8,6 +9,8 @@
 //!   skipped.
 //! - [`run`]: runs a command (an oracle script, a setup step) and turns a failure into an [`Error`] that holds
 //!   the command line, the exit status and the end of its output.
+//! - [`runs`]: what two training runs left on disk, compared ([`runs::checkpoint_weights`],
+//!   [`runs::relative_weight_difference`], [`runs::files_under`]).
 //! - [`envs`]: the environments the tests share ([`envs::NUSCENES_DEVKIT`], [`envs::WAYMO_PROTOS`],
 //!   [`envs::WAYMO_METRICS`], [`envs::SPCONV`]).
 //!
@@ -32,6 +35,7 @@
 pub mod envs;
 mod error;
 mod python;
+pub mod runs;
 
 pub use error::{Error, Result};
 pub use python::{ENABLE_VAR, PythonEnv, python_tests_enabled, run, target_dir};

@@ -11,16 +11,6 @@ pub enum Error {
     /// A tensor operation failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
-    /// A run that cannot be trained data-parallel (yet) was started on more than one rank.
-    #[error("{what} cannot run on {world} ranks: {reason}")]
-    NotDataParallel {
-        /// What was asked for.
-        what: &'static str,
-        /// Ranks of the group.
-        world: usize,
-        /// Why.
-        reason: &'static str,
-    },
     /// A collective of the data-parallel group failed.
     #[error(transparent)]
     Dist(#[from] calico_dist::Error),

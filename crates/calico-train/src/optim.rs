@@ -52,6 +52,8 @@ pub struct StepStats {
     pub grad_norm: f64,
     /// Learning rate used for this step.
     pub lr: f64,
+    /// Seconds this rank spent in collectives during the step (0 in one process; set by [`crate::Phase::train`]).
+    pub comm_s: f64,
 }
 
 struct Slot {
@@ -178,7 +180,11 @@ impl AdamW {
             let theta = ((slot.var.as_tensor() * decay)? - (update * lr)?)?;
             slot.var.set(&theta)?;
         }
-        Ok(StepStats { grad_norm, lr })
+        Ok(StepStats {
+            grad_norm,
+            lr,
+            comm_s: 0.0,
+        })
     }
 
     /// The optimizer state as named tensors (`optim.m.<var>`, `optim.v.<var>`), for a checkpoint.

@@ -256,7 +256,12 @@ impl<'a> Phase<'a> {
             opt,
             log.as_mut(),
             build,
-            |opt, s, batch| step(opt, s, batch).map_err(|e| self.name_fault(e, &last)),
+            |opt, s, batch| {
+                let before = self.group.collective_s();
+                let mut out = step(opt, s, batch).map_err(|e| self.name_fault(e, &last))?;
+                out.stats.comm_s = self.group.collective_s() - before;
+                Ok(out)
+            },
             observe,
             |opt, done, loss| match writer {
                 true => Ok(save_checkpoint(&last, varmap, Some(opt), &self.meta(done, loss))?),

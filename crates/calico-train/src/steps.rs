@@ -67,6 +67,9 @@ pub struct StepRecord<T> {
     pub data_wait_s: f64,
     /// Seconds of the step, data wait included.
     pub step_s: f64,
+    /// Seconds of the step this rank spent in collectives: the gradient all-reduce, SyncBN's statistics, the
+    /// loss mean, waiting for the slowest rank included (0 in one process).
+    pub comm_s: f64,
     /// Run-specific fields.
     #[serde(flatten)]
     pub extra: T,
@@ -118,6 +121,7 @@ where
                 frames_per_s: out.keyframes as f64 / step_s.max(1e-9),
                 data_wait_s,
                 step_s,
+                comm_s: out.stats.comm_s,
                 extra: out.extra,
             };
             if let Some(log) = log.as_deref_mut() {
@@ -236,6 +240,7 @@ mod tests {
             stats: StepStats {
                 grad_norm: 1.0,
                 lr: 0.1,
+                comm_s: 0.0,
             },
             keyframes: 2,
             extra: Extra { tag: 7 },

@@ -241,9 +241,13 @@ impl CenterPointHead {
                 }
             }
             let peaks = hm_all.iter().filter(|&&v| v >= 1.0 - 1e-6).count();
+            // Normalised by the global batch's counts under data parallelism
+            // ([`calico_dist::sync::global_counts`]).
+            let ([peaks_all, targets_all], ranks) =
+                calico_dist::sync::global_counts([peaks as f64, idx.len() as f64])?;
             let hm_t = Tensor::from_vec(hm_all, (b, classes.len(), nx, ny), &dev)?;
             let hl = losses::gaussian_focal_loss_sum(&out.heatmap, &hm_t)?;
-            heatmap = (heatmap + (hl / peaks.max(1) as f64)?)?;
+            heatmap = (heatmap + (hl * (ranks / peaks_all.max(1.0)))?)?;
             if !idx.is_empty() {
                 let m = idx.len();
                 // (b, 10, nx, ny) → (b·nx·ny, 10): gather the rows at the target cells.
@@ -254,7 +258,7 @@ impl CenterPointHead {
                 let pred = pred.index_select(&Tensor::from_vec(idx, m, &dev)?, 0)?; // (m, 10)
                 let tgt = Tensor::from_vec(tgt, (m, CODE_SIZE), &dev)?;
                 let l1 = losses::weighted_l1_sum(&pred, &tgt, &weights.unsqueeze(0)?)?;
-                bbox = (bbox + (l1 * (self.cfg.bbox_weight as f64 / (m as f64 + 1e-4)))?)?;
+                bbox = (bbox + (l1 * (self.cfg.bbox_weight as f64 * ranks / (targets_all + 1e-4)))?)?;
             }
         }
         let total = (&heatmap + &bbox)?;

@@ -382,7 +382,12 @@ impl TransFusionHead {
             }
         }
         let lc = &self.cfg.loss;
-        let avg = num_pos.max(1) as f64;
+        let (hm_t, hm_pos) =
+            dense_heatmap_target(&self.coder, gts, k, lc.gaussian_overlap, lc.min_radius, dev)?;
+        // Normalised by the global batch's counts under data parallelism ([`calico_dist::sync::global_counts`]).
+        let ([pos_all, peaks_all], ranks) =
+            calico_dist::sync::global_counts([num_pos as f64, hm_pos as f64])?;
+        let avg = pos_all.max(1.0) / ranks;
         let cls_t = Tensor::from_vec(cls_t, (b, n, k), dev)?;
         let cls_loss =
             losses::sigmoid_focal_loss_sum(&out.cls_logits, &cls_t, lc.focal_gamma, Some(lc.focal_alpha))?;
@@ -390,10 +395,8 @@ impl TransFusionHead {
         let box_t = Tensor::from_vec(box_t, (b, n, CODE_SIZE), dev)?;
         let box_w = Tensor::from_vec(box_w, (b, n, CODE_SIZE), dev)?;
         let bbox = (losses::weighted_l1_sum(&out.box_code, &box_t, &box_w)? * (lc.bbox_weight as f64 / avg))?;
-        let (hm_t, hm_pos) =
-            dense_heatmap_target(&self.coder, gts, k, lc.gaussian_overlap, lc.min_radius, dev)?;
         let heatmap = losses::gaussian_focal_loss_sum(&out.dense_heatmap, &hm_t)?;
-        let heatmap = (heatmap * (lc.heatmap_weight as f64 / hm_pos.max(1) as f64))?;
+        let heatmap = (heatmap * (lc.heatmap_weight as f64 * ranks / peaks_all.max(1.0)))?;
         let total = ((&heatmap + &cls_loss)? + &bbox)?;
         Ok(TransFusionLosses {
             heatmap,
