@@ -8,6 +8,10 @@
 //!   skipped.
 //! - [`run`]: runs a command (an oracle script, a setup step) and turns a failure into an [`Error`] that holds
 //!   the command line, the exit status and the end of its output.
+//! - [`alloc`]: [`alloc::CountingAllocator`] and [`alloc::peak_bytes_during`], for tests that assert a
+//!   reader refuses an absurd size without allocating for it.
+//! - [`fuzz`]: [`fuzz::replay_regressions`], which runs the inputs the fuzzer found (`fuzz/regressions/`)
+//!   through a target's entry point, and [`fuzz::damaged_copies`] of genuine inputs.
 //! - [`envs`]: the environments the tests share ([`envs::NUSCENES_DEVKIT`], [`envs::WAYMO_PROTOS`],
 //!   [`envs::WAYMO_METRICS`]).
 //!
@@ -29,8 +33,10 @@
 #![deny(missing_docs)]
 #![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
 
+pub mod alloc;
 pub mod envs;
 mod error;
+pub mod fuzz;
 mod python;
 
 pub use error::{Error, Result};
