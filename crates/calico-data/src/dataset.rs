@@ -21,6 +21,7 @@ use calico_geometry::Box3d;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::limits::plausible_point;
 use crate::nuscenes::lidar::read_pcd_bin_floats;
 use crate::nuscenes::{LIDAR_CHANNEL, NuScenes, NuScenesSplit, Split};
 use crate::sample::{LoadOptions, Sample, SceneDataset};
@@ -112,8 +113,18 @@ impl StoredKeyframe {
         self.floats.len() < 5
     }
 
-    /// Whether the sample keeps each stored point: finite x, y, z and intensity, and outside the square
-    /// `|x| < min_distance_m && |y| < min_distance_m` (the rule of both readers).
+    /// Stored points that are not [`plausible_point`]s (NaN, infinite or absurd): the sample drops them and
+    /// the pooling gives them region -1; a caller that pools or trains on the keyframe warns when this is not 0.
+    pub fn invalid_points(&self) -> usize {
+        self.floats
+            .chunks_exact(5)
+            .filter(|p| !plausible_point(p))
+            .count()
+    }
+
+    /// Whether the sample keeps each stored point: a [`plausible_point`] (finite x, y, z and intensity,
+    /// coordinates within bounds) outside the square `|x| < min_distance_m && |y| < min_distance_m` (the rule of
+    /// both readers).
     pub fn kept(&self, min_distance_m: f32) -> impl Iterator<Item = bool> + '_ {
         self.floats
             .chunks_exact(5)
@@ -121,9 +132,10 @@ impl StoredKeyframe {
     }
 }
 
-/// The readers' keyframe filter on one `[x, y, z, intensity, ..]` point.
+/// The readers' keyframe filter on one `[x, y, z, intensity, ..]` point: a [`plausible_point`] outside the
+/// close-point square.
 pub(crate) fn keeps_point(p: &[f32], min_distance_m: f32) -> bool {
-    p[..4].iter().all(|v| v.is_finite()) && !(p[0].abs() < min_distance_m && p[1].abs() < min_distance_m)
+    plausible_point(p) && !(p[0].abs() < min_distance_m && p[1].abs() < min_distance_m)
 }
 
 /// Whether a key can be used as a file name (non-empty ASCII letters, digits, `-` and `_`).

@@ -95,6 +95,31 @@ pub enum Error {
         /// The dataset root.
         root: PathBuf,
     },
+    /// A dataset file whose path stays inside the root as written but resolves (through a symbolic link) to a
+    /// place outside it.
+    #[error("{row}: {path} resolves to {resolved}, outside the dataset root {root}")]
+    LinkEscapesRoot {
+        /// What named the file: `sample_data <token> filename "<filename>"`, `tfrecord file`, ...
+        row: String,
+        /// The path as joined onto the root.
+        path: PathBuf,
+        /// Where it resolves to.
+        resolved: PathBuf,
+        /// The dataset root (resolved).
+        root: PathBuf,
+    },
+    /// A file (or a size read from one) beyond its documented limit ([`crate::limits`]).
+    #[error("{path}: {what} of {size_bytes} bytes is over the limit of {max_bytes} bytes")]
+    TooLarge {
+        /// The file.
+        path: PathBuf,
+        /// What is too large (`table`, `.pcd.bin`, ...).
+        what: &'static str,
+        /// Its size.
+        size_bytes: u64,
+        /// The limit.
+        max_bytes: u64,
+    },
     /// A camera image that does not decode.
     #[error("cannot decode image {path}: {source}")]
     ImageDecode {

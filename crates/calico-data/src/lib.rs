@@ -26,9 +26,14 @@
 //! [`nuscenes::NuScenes::open`], so a dangling token fails there, named, and never mid-training.
 //!
 //! Bad input never panics: a `.pcd.bin` whose length is not a multiple of 20 bytes, a missing table or blob,
-//! a dangling token, a `filename` escaping the root and an undecodable image are [`Error`]s naming the file or
-//! record; points with NaN/inf coordinates or intensity are **dropped and counted**
-//! ([`nuscenes::lidar::SweepStats`]).
+//! a dangling token, a `filename` escaping the root (with `..`, absolute, or through a symbolic link that resolves
+//! outside it) and an undecodable image are [`Error`]s naming the file or record; no size read from a file
+//! allocates before it is checked ([`limits`] lists every bound); LiDAR points with NaN/inf (or absurd)
+//! coordinates or intensity are **dropped and counted** ([`Sample::invalid_points_dropped`],
+//! [`StoredKeyframe::invalid_points`]), while a non-finite box or calibration, or an absurd pose, is an
+//! [`Error`]. Every reader has a bytes-level entry point (`parse_table`, `pcd_bin_floats`,
+//! `MapExpansion::from_slice`, [`camera_image::decode_image_bytes`], `TfRecordReader` over a slice, the
+//! `Frame` proto) that the cargo-fuzz targets in `fuzz/` call.
 //!
 //! # Example
 //!
@@ -60,9 +65,12 @@
 //! [`nuscenes::Tables`]), calico-models and calico-contrast (consume [`Sample`]s).
 #![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
 
+pub mod camera_image;
 pub mod dataset;
 mod error;
+pub mod limits;
 pub mod nuscenes;
+mod root;
 pub mod sample;
 pub mod waymo;
 

@@ -37,6 +37,10 @@ pub struct Sample {
     pub lidar: PointCloud,
     /// Number of leading points of `lidar` that come from the keyframe sweep itself (after close-point removal).
     pub keyframe_points: usize,
+    /// Points the reader dropped, over the keyframe and its sweeps, because a value was NaN or infinite or a
+    /// coordinate absurd ([`crate::limits::plausible_point`]); real data has none, so callers warn when it is
+    /// not 0.
+    pub invalid_points_dropped: usize,
     /// Keyframe LiDAR → ego (calibrated sensor).
     pub ego_from_lidar: Isometry3<f64>,
     /// Ego → global at the keyframe LiDAR timestamp (ego pose).

@@ -78,7 +78,7 @@ fn non_finite_points_are_dropped_and_counted() {
     let bytes: Vec<u8> = floats.iter().flat_map(|v| v.to_le_bytes()).collect();
     std::fs::write(&path, bytes).unwrap();
     let after = nusc.multisweep(sample, 1, 1.0).unwrap();
-    assert_eq!(after.stats.non_finite_dropped, 2);
+    assert_eq!(after.stats.invalid_dropped, 2);
     assert_eq!(after.cloud.len(), before.cloud.len() - 2);
     assert!(after.cloud.as_flat().iter().all(|v| v.is_finite()));
 }

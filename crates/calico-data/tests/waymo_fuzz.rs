@@ -1,7 +1,8 @@
 //! Deterministic mini-fuzz (always on): thousands of seeded random and mutated inputs through the TFRecord reader,
 //! the record index, the `Frame` decoder and the range image conversion; nothing may panic, and what the reader
 //! accepts must be consistent with the bytes it was given. The coverage-guided counterparts are the cargo-fuzz
-//! targets in `fuzz/fuzz_targets/{tfrecord,frame}.rs`; regressions they find are kept at the end of this file.
+//! targets `tfrecord`, `frame` and `range_image` (`fuzz/entries/data.rs`), whose crash inputs replay in
+//! `fuzz_regressions.rs`; the regressions found before those existed are kept at the end of this file.
 
 use calico_data::waymo::proto::{self, LaserName};
 use calico_data::waymo::{
@@ -196,6 +197,12 @@ fn seed_frame() -> proto::Frame {
         laser_labels: vec![proto::Label {
             r#type: Some(1),
             num_lidar_points_in_box: Some(3),
+            r#box: Some(proto::LabelBox {
+                width: Some(1.0),
+                length: Some(2.0),
+                height: Some(1.5),
+                ..Default::default()
+            }),
             ..Default::default()
         }],
     }

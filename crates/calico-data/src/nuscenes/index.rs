@@ -11,6 +11,7 @@ use std::path::{Component, Path};
 use calico_geometry::frames::try_isometry_from_wxyz;
 
 use crate::error::{Error, Result};
+use crate::limits::check_translation;
 use crate::nuscenes::tables::Tables;
 
 /// Resolved links of one `sample_data` record.
@@ -143,13 +144,13 @@ fn check_filename(table: &'static str, token: &str, filename: &str, root: &Path)
 }
 
 fn check_pose(table: &'static str, token: &str, translation: [f64; 3], rotation: [f64; 4]) -> Result<()> {
-    try_isometry_from_wxyz(translation, rotation)
-        .map(|_| ())
-        .map_err(|e| Error::BadRecord {
-            table,
-            token: token.to_string(),
-            reason: e.to_string(),
-        })
+    let bad = |reason: String| Error::BadRecord {
+        table,
+        token: token.to_string(),
+        reason,
+    };
+    try_isometry_from_wxyz(translation, rotation).map_err(|e| bad(e.to_string()))?;
+    check_translation(&translation).map_err(bad)
 }
 
 impl Index {

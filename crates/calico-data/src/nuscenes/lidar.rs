@@ -1,9 +1,12 @@
 //! LiDAR blobs: `.pcd.bin` parsing and the devkit's multi-sweep aggregation.
 //!
 //! A `.pcd.bin` is raw little-endian `f32`, 5 per point (x, y, z, intensity, ring). Its length must be a
-//! multiple of 20 bytes ([`Error::BadPointFile`] otherwise). Points with a non-finite x, y, z or intensity are
-//! **dropped and counted** ([`SweepStats::non_finite_dropped`]); the devkit would keep them, but no real
-//! nuScenes file has any, and one NaN would poison voxelisation downstream.
+//! multiple of 20 bytes ([`Error::BadPointFile`] otherwise) and at most [`MAX_PCD_BIN_BYTES`]. Points that are
+//! not [`plausible_point`]s (a NaN or infinite x, y, z or intensity, or a coordinate beyond
+//! [`crate::limits::MAX_POINT_COORD_M`]) are **dropped and counted**
+//! ([`SweepStats::invalid_dropped`], summed into `Sample::invalid_points_dropped`); the devkit would keep them,
+//! but no real nuScenes file has any, and one NaN would poison voxelisation downstream. The bound on the
+//! coordinates, with the bound on pose translations checked at open, keeps every transformed point finite.
 
 use std::io::Read;
 use std::path::Path;
@@ -11,6 +14,7 @@ use std::path::Path;
 use nalgebra::{Matrix4, Quaternion, UnitQuaternion, Vector3};
 
 use crate::error::{Error, Result};
+use crate::limits::{MAX_PCD_BIN_BYTES, check_file_size, plausible_point};
 use crate::sample::LidarPoint;
 
 /// Floats per point in a `.pcd.bin` file.
@@ -21,8 +25,8 @@ pub const PCD_BIN_FLOATS: usize = 5;
 pub struct SweepStats {
     /// Points in the files (length / 20), before any removal.
     pub raw_points: usize,
-    /// Points dropped because a coordinate or the intensity was NaN or infinite.
-    pub non_finite_dropped: usize,
+    /// Points dropped because they are not [`plausible_point`]s (NaN or infinite values, absurd coordinates).
+    pub invalid_dropped: usize,
     /// Points dropped by close-point removal.
     pub close_dropped: usize,
 }
@@ -31,17 +35,7 @@ pub struct SweepStats {
 pub fn read_pcd_bin_floats(path: &Path) -> Result<Vec<f32>> {
     let mut file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
     let len_bytes = file.metadata().map_err(|e| Error::io(path, e))?.len();
-    if len_bytes % (4 * PCD_BIN_FLOATS as u64) != 0 {
-        return Err(Error::BadPointFile {
-            path: path.to_path_buf(),
-            len_bytes,
-        });
-    }
-    let n_floats = usize::try_from(len_bytes / 4).map_err(|_| Error::BadPointFile {
-        path: path.to_path_buf(),
-        len_bytes,
-    })?;
-    let mut floats = vec![0f32; n_floats];
+    let mut floats = vec![0f32; float_count(path, len_bytes)?];
     file.read_exact(bytemuck::cast_slice_mut(&mut floats))
         .map_err(|e| Error::io(path, e))?;
     // The file may have grown between metadata and read; what was read is a whole number of points anyway.
@@ -51,6 +45,29 @@ pub fn read_pcd_bin_floats(path: &Path) -> Result<Vec<f32>> {
         }
     }
     Ok(floats)
+}
+
+/// Parses the bytes of a `.pcd.bin` (`origin` names it in errors) into 5 floats per point.
+pub fn pcd_bin_floats(bytes: &[u8], origin: &Path) -> Result<Vec<f32>> {
+    let n = float_count(origin, bytes.len() as u64)?;
+    Ok(bytes
+        .chunks_exact(4)
+        .take(n)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect())
+}
+
+/// The number of floats of a `.pcd.bin` of `len_bytes` (a multiple of 20, [`Error::BadPointFile`] otherwise).
+fn float_count(path: &Path, len_bytes: u64) -> Result<usize> {
+    let bad = || Error::BadPointFile {
+        path: path.to_path_buf(),
+        len_bytes,
+    };
+    check_file_size(path, ".pcd.bin", len_bytes, MAX_PCD_BIN_BYTES)?;
+    if !len_bytes.is_multiple_of(4 * PCD_BIN_FLOATS as u64) {
+        return Err(bad());
+    }
+    usize::try_from(len_bytes / 4).map_err(|_| bad())
 }
 
 /// Reads one `.pcd.bin` into points in its own sensor frame (`time_lag_s` = 0), dropping non-finite points.
@@ -96,8 +113,8 @@ pub fn transform_sweep(
     let m = ref_from_current;
     for p in floats.chunks_exact(PCD_BIN_FLOATS) {
         let (x, y, z, intensity) = (p[0], p[1], p[2], p[3]);
-        if !(x.is_finite() && y.is_finite() && z.is_finite() && intensity.is_finite()) {
-            stats.non_finite_dropped += 1;
+        if !plausible_point(p) {
+            stats.invalid_dropped += 1;
             continue;
         }
         if x.abs() < min_distance_m && y.abs() < min_distance_m {
@@ -137,7 +154,7 @@ mod tests {
     }
 
     #[test]
-    fn non_finite_points_are_dropped_and_counted() {
+    fn invalid_points_are_dropped_and_counted() {
         let dir = tempfile::tempdir().unwrap();
         let floats = [
             5.0,
@@ -171,7 +188,7 @@ mod tests {
             stats,
             SweepStats {
                 raw_points: 4,
-                non_finite_dropped: 2,
+                invalid_dropped: 2,
                 close_dropped: 1
             }
         );

@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
 use crate::error::{Error, Result};
+use crate::limits::{MAX_MAP_EXPANSION_BYTES, read_capped};
 use crate::nuscenes::raster::Canvas;
 
 /// A map node (global metres).
@@ -227,10 +228,15 @@ impl BevMapTarget {
 }
 
 impl MapExpansion {
-    /// Reads a map expansion JSON file; refuses versions below 1.3.
+    /// Reads a map expansion JSON file (at most [`MAX_MAP_EXPANSION_BYTES`]); refuses versions below 1.3.
     pub fn read(path: &Path) -> Result<MapExpansion> {
-        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-        let map: MapExpansion = serde_json::from_slice(&bytes).map_err(|source| Error::Json {
+        let bytes = read_capped(path, "map expansion", MAX_MAP_EXPANSION_BYTES)?;
+        Self::from_slice(&bytes, path)
+    }
+
+    /// Parses the bytes of a map expansion file (`path` names it in errors); refuses versions below 1.3.
+    pub fn from_slice(bytes: &[u8], path: &Path) -> Result<MapExpansion> {
+        let map: MapExpansion = serde_json::from_slice(bytes).map_err(|source| Error::Json {
             path: path.to_path_buf(),
             source,
         })?;

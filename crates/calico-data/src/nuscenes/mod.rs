@@ -13,8 +13,9 @@ mod split_lists;
 pub mod splits;
 pub mod tables;
 
+pub use crate::camera_image::decode_image;
 pub use dataset::NuScenesSplit;
 pub use map::{BevMapTarget, MapClass, MapExpansion, MapGeometry};
-pub use reader::{KeyframeSummary, LIDAR_CHANNEL, MultiSweep, NuScenes, decode_image};
+pub use reader::{KeyframeSummary, LIDAR_CHANNEL, MultiSweep, NuScenes};
 pub use splits::{CustomSplits, Split};
 pub use tables::{DetectionClass, Tables};

@@ -9,11 +9,13 @@ use calico_geometry::{BevGrid, Box3d};
 use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
 use rayon::prelude::*;
 
+use crate::camera_image::decode_image;
 use crate::error::{Error, Result};
 use crate::nuscenes::index::{Index, is_contained};
 use crate::nuscenes::lidar::{SweepStats, read_pcd_bin_floats, transform_matrix, transform_sweep};
 use crate::nuscenes::map::{BevMapTarget, MapExpansion, MapGeometry};
 use crate::nuscenes::tables::{DetectionClass, Scene, Tables, VISIBILITY_LEVELS};
+use crate::root::DatasetRoot;
 use crate::sample::{
     Annotation, CameraFrame, CameraId, ClassLabel, LidarPoint, LoadOptions, PointCloud, Sample,
 };
@@ -24,7 +26,7 @@ pub const LIDAR_CHANNEL: &str = "LIDAR_TOP";
 /// An opened nuScenes v1.0 dataset: the 13 tables of `<root>/<version>/` with every token link resolved.
 #[derive(Debug)]
 pub struct NuScenes {
-    root: PathBuf,
+    root: DatasetRoot,
     version: String,
     tables: Tables,
     pub(crate) index: Index,
@@ -64,16 +66,23 @@ impl NuScenes {
     /// table, field and token), every pose quaternion, every `filename` (must stay inside `root`) and every
     /// scene's sample chain. No blob is read.
     pub fn open(root: impl AsRef<Path>, version: &str) -> Result<NuScenes> {
-        let root = root.as_ref().to_path_buf();
+        let root = root.as_ref();
         if !is_contained(version) || version.contains('/') {
             return Err(Error::InvalidArgument(format!(
                 "version {version:?} is not a plain folder name"
             )));
         }
         let tables = Tables::read_dir(&root.join(version))?;
-        let index = Index::build(&tables, &root)?;
+        Self::from_tables(root, version, tables)
+    }
+
+    /// A dataset of tables already in memory (read elsewhere, or built by a test or a fuzzer): the same link,
+    /// pose and filename checks as [`NuScenes::open`]; blobs are read from under `root` when asked for.
+    pub fn from_tables(root: impl AsRef<Path>, version: &str, tables: Tables) -> Result<NuScenes> {
+        let root = root.as_ref();
+        let index = Index::build(&tables, root)?;
         Ok(NuScenes {
-            root,
+            root: DatasetRoot::new(root),
             version: version.to_string(),
             tables,
             index,
@@ -83,7 +92,7 @@ impl NuScenes {
 
     /// The dataset root.
     pub fn root(&self) -> &Path {
-        &self.root
+        self.root.given()
     }
 
     /// The version folder name.
@@ -172,17 +181,20 @@ impl NuScenes {
             })
     }
 
-    /// Absolute path of a blob; refuses filenames that leave the root (checked at open too).
+    /// Absolute path of a blob; refuses filenames that leave the root (checked at open too) and files that
+    /// resolve outside it through a symbolic link ([`Error::LinkEscapesRoot`] naming the row).
     pub fn blob_path(&self, table: &'static str, token: &str, filename: &str) -> Result<PathBuf> {
         if !is_contained(filename) {
             return Err(Error::PathEscapesRoot {
                 table,
                 token: token.to_string(),
                 filename: filename.to_string(),
-                root: self.root.clone(),
+                root: self.root.given().to_path_buf(),
             });
         }
-        Ok(self.root.join(filename))
+        self.root.contain(self.root.given().join(filename), || {
+            format!("{table} {token} filename {filename:?}")
+        })
     }
 
     fn sd_path(&self, sd: usize) -> Result<PathBuf> {
@@ -257,7 +269,7 @@ impl NuScenes {
         for (p, s) in &per_sweep {
             points.extend_from_slice(p);
             stats.raw_points += s.raw_points;
-            stats.non_finite_dropped += s.non_finite_dropped;
+            stats.invalid_dropped += s.invalid_dropped;
             stats.close_dropped += s.close_dropped;
         }
         Ok(MultiSweep {
@@ -318,6 +330,11 @@ impl NuScenes {
                 yaw_rad: yaw_from_rotation(&lidar_from_box.rotation) as f32,
                 velocity_mps: [v.x as f32, v.y as f32],
             };
+            crate::limits::check_box(&box_in_lidar).map_err(|reason| Error::BadRecord {
+                table: "sample_annotation",
+                token: a.token.clone(),
+                reason,
+            })?;
             let visibility = links.visibility.and_then(|vi| {
                 let vis = &self.tables.visibility[vi];
                 vis.token.parse::<u8>().ok().or_else(|| {
@@ -396,7 +413,7 @@ impl NuScenes {
     }
 
     /// What `cargo xtask info` reports for one keyframe: its LIDAR_TOP point count, the devkit's 10-sweep
-    /// `from_file_multisweep(min_distance=1.0)` point count (non-finite points included, as the devkit keeps
+    /// `from_file_multisweep(min_distance=1.0)` point count (invalid points included, as the devkit keeps
     /// them), and its annotations per detection class (in [`DetectionClass::ALL`] order).
     pub fn keyframe_summary(&self, sample: usize) -> Result<KeyframeSummary> {
         let ms = self.multisweep(sample, 10, 1.0)?;
@@ -409,7 +426,7 @@ impl NuScenes {
         Ok(KeyframeSummary {
             sample_token: self.tables.sample[sample].token.clone(),
             points: self.keyframe_point_count(sample)?,
-            points_10_sweeps: ms.cloud.len() + ms.stats.non_finite_dropped,
+            points_10_sweeps: ms.cloud.len() + ms.stats.invalid_dropped,
             annotations,
         })
     }
@@ -435,6 +452,7 @@ impl NuScenes {
             timestamp_us: self.tables.sample_data[sd].timestamp,
             lidar: sweep.cloud,
             keyframe_points: sweep.keyframe_points,
+            invalid_points_dropped: sweep.stats.invalid_dropped,
             ego_from_lidar: self.ego_from_sensor(sd),
             global_from_ego: self.global_from_ego(sd),
             cameras: cameras?,
@@ -448,17 +466,4 @@ fn intrinsics_of(k: &[Vec<f64>]) -> Option<Matrix3<f64>> {
         return None;
     }
     Some(Matrix3::from_fn(|r, c| k[r][c]))
-}
-
-/// Decodes a camera image (JPEG or PNG, by content) into RGB8.
-pub fn decode_image(path: &Path) -> Result<image::RgbImage> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
-        .with_guessed_format()
-        .map_err(|e| Error::io(path, e))?;
-    let img = reader.decode().map_err(|source| Error::ImageDecode {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    Ok(img.into_rgb8())
 }

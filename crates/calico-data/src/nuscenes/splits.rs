@@ -123,7 +123,7 @@ pub struct CustomSplits(pub BTreeMap<String, Vec<String>>);
 impl CustomSplits {
     /// Reads a `splits.json` file.
     pub fn read(path: &Path) -> Result<CustomSplits> {
-        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let bytes = crate::limits::read_capped(path, "splits file", crate::limits::MAX_TABLE_BYTES)?;
         serde_json::from_slice(&bytes).map_err(|source| Error::Json {
             path: path.to_path_buf(),
             source,

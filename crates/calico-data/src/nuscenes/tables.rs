@@ -16,6 +16,7 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::limits::{MAX_TABLE_BYTES, read_capped};
 
 /// `attribute.json`: a property of an instance that can change (`vehicle.moving`, ...).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -541,14 +542,25 @@ fn read_table<T: DeserializeOwned>(dir: &Path, name: &'static str) -> Result<Vec
     let path = table_path(dir, name);
     // The whole file is read at once: serde_json parses a slice several times faster than a reader, and the
     // largest real table (trainval sample_data.json) is about 1 GB of text.
-    let bytes = match std::fs::read(&path) {
+    let bytes = match read_capped(&path, "table", MAX_TABLE_BYTES) {
         Ok(b) => b,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+        Err(Error::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
             return Err(Error::MissingTable { table: name, path });
         }
-        Err(e) => return Err(Error::io(path, e)),
+        Err(e) => return Err(e),
     };
-    serde_json::from_slice(&bytes).map_err(|source| Error::Json { path, source })
+    parse_table(&bytes, &path)
+}
+
+/// Parses the bytes of one table file (`origin` names it in errors, [`Error::Json`] with line and column).
+///
+/// Allocation follows the bytes parsed (serde_json sizes nothing from the input), and nesting deeper than
+/// serde_json's recursion limit (128) is an error, not a stack overflow.
+pub fn parse_table<T: DeserializeOwned>(bytes: &[u8], origin: &Path) -> Result<Vec<T>> {
+    serde_json::from_slice(bytes).map_err(|source| Error::Json {
+        path: origin.to_path_buf(),
+        source,
+    })
 }
 
 fn write_table<T: Serialize>(dir: &Path, name: &str, records: &[T]) -> Result<()> {

@@ -10,6 +10,7 @@ use super::frame::WaymoFrame;
 use super::points::{PointConverter, PointOptions};
 use super::proto;
 use super::tfrecord::{TfRecordIndex, TfRecordReader};
+use crate::root::DatasetRoot;
 use crate::sample::LoadOptions;
 use crate::{Error, Result};
 
@@ -59,10 +60,12 @@ impl Default for WaymoConfig {
     }
 }
 
-/// Lists every `*.tfrecord` file under `root` (recursively, sorted by path; symlinked folders are not followed).
+/// Lists every `*.tfrecord` file under `root` (recursively, sorted by path; symlinked folders are not followed,
+/// and a symlinked file that resolves outside the root is [`Error::LinkEscapesRoot`]).
 pub fn tfrecord_files(root: &Path) -> Result<Vec<PathBuf>> {
     let mut files = Vec::new();
     let mut stack = vec![root.to_path_buf()];
+    let root = DatasetRoot::new(root);
     while let Some(dir) = stack.pop() {
         let entries = std::fs::read_dir(&dir).map_err(|e| Error::io(&dir, e))?;
         for entry in entries {
@@ -72,6 +75,9 @@ pub fn tfrecord_files(root: &Path) -> Result<Vec<PathBuf>> {
             if kind.is_dir() {
                 stack.push(path);
             } else if path.extension().is_some_and(|e| e == "tfrecord") && path.is_file() {
+                if kind.is_symlink() {
+                    root.contain(path.clone(), || "tfrecord file".to_string())?;
+                }
                 files.push(path);
             }
         }

@@ -6,6 +6,7 @@ use nalgebra::{Isometry3, Matrix3, Matrix4, Point3, Rotation3, UnitQuaternion};
 
 use super::points::{PointConverter, PointOptions, WaymoPoint};
 use super::proto::{self, CameraName, DifficultyLevel, LabelType, LaserName};
+use crate::limits::check_translation;
 use crate::sample::WaymoClass;
 
 /// calico's class of a Waymo label type (`None` for `TYPE_UNKNOWN`).
@@ -67,14 +68,17 @@ impl WaymoLabel {
         }
     }
 
-    fn from_proto(l: &proto::Label) -> Self {
+    /// The typed label; a box with a NaN or infinite centre, size or heading (or a size not > 0), or an
+    /// infinite speed, is an error naming the label id.
+    fn from_proto(l: &proto::Label) -> Result<Self, String> {
         let b = l.r#box.clone().unwrap_or_default();
         let m = l.metadata.clone().unwrap_or_default();
         let speed = [m.speed_x() as f32, m.speed_y() as f32, m.speed_z() as f32];
         let center = Point3::new(b.center_x() as f32, b.center_y() as f32, b.center_z() as f32);
         let size = [b.width() as f32, b.length() as f32, b.height() as f32];
         let box_in_vehicle = Box3d::new(center, size, b.heading() as f32).with_velocity([speed[0], speed[1]]);
-        WaymoLabel {
+        crate::limits::check_box(&box_in_vehicle).map_err(|e| format!("label {:?}: {e}", l.id()))?;
+        Ok(WaymoLabel {
             id: l.id().to_string(),
             label_type: l.r#type(),
             class: waymo_class(l.r#type()),
@@ -85,7 +89,7 @@ impl WaymoLabel {
             tracking_difficulty: l.tracking_difficulty_level(),
             num_lidar_points_in_box: l.num_lidar_points_in_box(),
             num_top_lidar_points_in_box: l.num_top_lidar_points_in_box(),
-        }
+        })
     }
 }
 
@@ -174,6 +178,9 @@ pub struct WaymoFrame {
     pub labels: Vec<WaymoLabel>,
     /// Points (first returns of all lasers, then second returns if selected).
     pub points: Vec<WaymoPoint>,
+    /// Range image pixels with a return whose point was dropped because it was not a
+    /// [`crate::limits::plausible_point`] (a NaN or infinite range, intensity or pixel pose).
+    pub invalid_points_dropped: usize,
 }
 
 fn rigid(t: Option<&proto::Transform>, what: &str) -> Result<Isometry3<f64>, String> {
@@ -181,7 +188,10 @@ fn rigid(t: Option<&proto::Transform>, what: &str) -> Result<Isometry3<f64>, Str
     if t.transform.len() != 16 {
         return Err(format!("{what} has {} values, expected 16", t.transform.len()));
     }
-    isometry_from_matrix4(&Matrix4::from_row_slice(&t.transform)).map_err(|e| format!("{what}: {e}"))
+    let iso =
+        isometry_from_matrix4(&Matrix4::from_row_slice(&t.transform)).map_err(|e| format!("{what}: {e}"))?;
+    check_translation(iso.translation.vector.as_slice()).map_err(|e| format!("{what}: {e}"))?;
+    Ok(iso)
 }
 
 fn camera_calibration(c: &proto::CameraCalibration) -> Result<WaymoCameraCalibration, String> {
@@ -190,6 +200,12 @@ fn camera_calibration(c: &proto::CameraCalibration) -> Result<WaymoCameraCalibra
         return Err(format!(
             "{name:?} camera has {} intrinsic values, expected 4..=9",
             c.intrinsic.len()
+        ));
+    }
+    if c.intrinsic.iter().any(|v| !v.is_finite()) {
+        return Err(format!(
+            "{name:?} camera intrinsic {:?} is not finite",
+            c.intrinsic
         ));
     }
     let mut intrinsic = [0.0; 9];
@@ -263,8 +279,13 @@ impl WaymoFrame {
             laser_calibrations,
             camera_calibrations,
             images,
-            labels: frame.laser_labels.iter().map(WaymoLabel::from_proto).collect(),
+            labels: frame
+                .laser_labels
+                .iter()
+                .map(WaymoLabel::from_proto)
+                .collect::<Result<_, String>>()?,
             points,
+            invalid_points_dropped: converter.invalid_dropped(),
         })
     }
 
@@ -298,8 +319,15 @@ mod tests {
     fn unknown_difficulty_follows_the_metrics_tool() {
         let mut l = WaymoLabel::from_proto(&proto::Label {
             num_lidar_points_in_box: Some(5),
+            r#box: Some(proto::LabelBox {
+                width: Some(1.0),
+                length: Some(2.0),
+                height: Some(1.5),
+                ..Default::default()
+            }),
             ..Default::default()
-        });
+        })
+        .unwrap();
         assert_eq!(l.effective_detection_level(), DifficultyLevel::Level2);
         l.num_lidar_points_in_box = 6;
         assert_eq!(l.effective_detection_level(), DifficultyLevel::Level1);

@@ -7,8 +7,13 @@
 
 use flate2::{Decompress, FlushDecompress, Status};
 
-/// Cap on one decompressed matrix (a 64x2650x6 float pose is about 4 MiB; this leaves a wide margin).
-pub const MAX_INFLATED_BYTES: usize = 256 << 20;
+/// Cap on one decompressed matrix: the largest real one, the TOP laser's 64 × 2650 × 6 float pixel pose, is about
+/// 4 MiB. The shape a `MatrixFloat` declares is serialized after its data, so it cannot bound the inflation up
+/// front: this absolute cap does, a payload that inflates past it is refused as soon as it does (a zlib bomb of
+/// 100 KiB stops at 32 MiB), and the output grows only with the bytes inflated. After inflation the declared shape
+/// must account for exactly the values there.
+pub const MAX_INFLATED_BYTES: usize = 32 << 20;
+const _: () = assert!(MAX_INFLATED_BYTES.is_power_of_two());
 
 /// A decoded float tensor: row-major `data` with shape `dims`.
 #[derive(Debug, Default, Clone)]
@@ -71,11 +76,16 @@ pub fn inflate(inflater: &mut Decompress, input: &[u8], out: &mut Vec<u8>) -> Re
                     "zlib payload inflates past the cap of {MAX_INFLATED_BYTES} bytes"
                 ));
             }
-            let extra = out
+            // Powers of two up to the cap (itself one), so the buffer never exceeds it and the last growth is a
+            // doubling, not a near-full copy; `reserve_exact` because `reserve` may round up past the cap.
+            let target = out
                 .capacity()
+                .saturating_mul(2)
                 .max(input.len().saturating_mul(2))
-                .clamp(4096, MAX_INFLATED_BYTES);
-            out.reserve(extra.min(MAX_INFLATED_BYTES - out.len()));
+                .max(4096)
+                .checked_next_power_of_two()
+                .map_or(MAX_INFLATED_BYTES, |t| t.min(MAX_INFLATED_BYTES));
+            out.reserve_exact(target - out.len());
         }
         let consumed = inflater.total_in() as usize;
         let before = (consumed, out.len());

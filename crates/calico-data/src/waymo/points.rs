@@ -7,7 +7,8 @@
 //! laser the per-pixel pose `Rz(yaw) Ry(pitch) Rx(roll)`, `t` (the TOP return-1 `range_image_pose`, shared by both
 //! returns) takes it to the global frame at the pixel's capture time and `inv(Frame.pose)` brings it back to the
 //! frame's vehicle frame (rolling-shutter compensation). Pixels with `range > 0` are kept in row-major order.
-//! Everything is computed in f64 and stored as f32.
+//! Everything is computed in f64 and stored as f32. A point that is not a [`plausible_point`] (NaN or infinite
+//! range, intensity or pose) is dropped and counted ([`PointConverter::invalid_dropped`]).
 //!
 //! Output order: all lasers' first returns (TOP, FRONT, SIDE_LEFT, SIDE_RIGHT, REAR), then all second returns.
 //! The work is split into one task per (laser, return) and run with rayon; [`PointConverter`] keeps one set of
@@ -19,6 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use super::matrix::{FloatMatrix, MatrixDecoder};
 use super::proto::{self, LaserName};
+use crate::limits::plausible_point;
 
 /// Which returns to convert.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -106,6 +108,8 @@ struct Slot {
     decoder: MatrixDecoder,
     image: FloatMatrix,
     points: Vec<WaymoPoint>,
+    /// Pixels with a return whose point was not plausible (dropped).
+    invalid: usize,
     azimuth_sin_cos: Vec<(f64, f64)>,
 }
 
@@ -113,6 +117,8 @@ struct Slot {
 #[derive(Debug, Default)]
 pub struct PointConverter {
     slots: Vec<Slot>,
+    /// Slots used by the last conversion.
+    used: usize,
     pose_slot: Slot,
 }
 
@@ -253,6 +259,7 @@ fn convert_job(
 ) -> Result<(), String> {
     let (h, w) = slot.image.hwc(4)?;
     slot.points.clear();
+    slot.invalid = 0;
     if h == 0 || w == 0 {
         return Ok(());
     }
@@ -303,10 +310,15 @@ fn convert_job(
                 p = pp.vehicle_from_global.fixed_view::<3, 3>(0, 0) * g
                     + pp.vehicle_from_global.fixed_view::<3, 1>(0, 3);
             }
+            let xyz = [p.x as f32, p.y as f32, p.z as f32];
+            if !plausible_point(&[xyz[0], xyz[1], xyz[2], data[px + 1]]) {
+                slot.invalid += 1;
+                continue;
+            }
             slot.points.push(WaymoPoint {
-                x_m: p.x as f32,
-                y_m: p.y as f32,
-                z_m: p.z as f32,
+                x_m: xyz[0],
+                y_m: xyz[1],
+                z_m: xyz[2],
                 range_m: range,
                 intensity: data[px + 1],
                 elongation: data[px + 2],
@@ -385,7 +397,18 @@ impl PointConverter {
         Ok(counts)
     }
 
-    /// Converts the frame's range images to points appended to `out` (cleared first).
+    /// Pixels with a return (range > 0) that the last [`PointConverter::convert`] dropped because their point
+    /// was not a [`plausible_point`] (a NaN or infinite range, intensity or pixel pose, or an absurd
+    /// coordinate); the official conversion would have kept them.
+    pub fn invalid_dropped(&self) -> usize {
+        self.slots[..self.used.min(self.slots.len())]
+            .iter()
+            .map(|s| s.invalid)
+            .sum()
+    }
+
+    /// Converts the frame's range images to points appended to `out` (cleared first); points that are not
+    /// [`plausible_point`]s are dropped and counted ([`PointConverter::invalid_dropped`]).
     pub fn convert(
         &mut self,
         frame: &proto::Frame,
@@ -393,6 +416,7 @@ impl PointConverter {
         out: &mut Vec<WaymoPoint>,
     ) -> Result<(), String> {
         out.clear();
+        self.used = 0;
         let jobs = self.decode_all(frame, options.returns)?;
         let has_pose = !self.pose_slot.image.data.is_empty();
         let pose = if has_pose {
@@ -410,6 +434,7 @@ impl PointConverter {
             .par_iter_mut()
             .zip(jobs.par_iter())
             .try_for_each(|(slot, job)| convert_job(job, slot, pose.as_ref(), drop_nlz))?;
+        self.used = jobs.len();
         out.reserve(self.slots[..jobs.len()].iter().map(|s| s.points.len()).sum());
         for slot in &self.slots[..jobs.len()] {
             out.extend_from_slice(&slot.points);

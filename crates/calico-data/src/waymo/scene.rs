@@ -7,8 +7,9 @@
 //! own pose and the frame pose. With `sweeps > 1`, the points of up to `sweeps - 1` previous frames of the same
 //! segment (file) are appended, moved into the keyframe's vehicle frame through the global frame, with
 //! `time_lag_s = (t_key - t_prev) * 1e-6`. Close-point removal (`min_distance_m`, square as the devkit's) is
-//! applied in each sweep's own vehicle frame, the Waymo counterpart of the sensor frame; points with a
-//! non-finite coordinate or intensity are dropped, as the nuScenes reader does.
+//! applied in each sweep's own vehicle frame, the Waymo counterpart of the sensor frame; points that are not
+//! [`crate::limits::plausible_point`]s are dropped at conversion and counted in
+//! `Sample::invalid_points_dropped`, as the nuScenes reader does.
 
 use calico_geometry::frames::transform_point;
 use nalgebra::{Isometry3, Point3};
@@ -16,6 +17,7 @@ use nalgebra::{Isometry3, Point3};
 use super::dataset::WaymoDataset;
 use super::frame::{WaymoFrame, label_type_name};
 use super::proto::CameraName;
+use crate::camera_image::decode_image_bytes;
 use crate::sample::{
     Annotation, CameraFrame, CameraId, ClassLabel, LidarPoint, LoadOptions, PointCloud, Sample, SceneDataset,
 };
@@ -77,12 +79,8 @@ fn cameras(frame: &WaymoFrame, path: &std::path::Path, offset: u64) -> Result<Ve
                 offset,
                 reason: format!("{:?} image has no calibration", im.camera),
             })?;
-        let image = image::load_from_memory_with_format(&im.jpeg, image::ImageFormat::Jpeg)
-            .map_err(|source| Error::ImageDecode {
-                path: path.join(format!("@{offset}/{:?}", im.camera)),
-                source,
-            })?
-            .to_rgb8();
+        let origin = path.join(format!("@{offset}/{:?}", im.camera));
+        let image = decode_image_bytes(&im.jpeg, Some(image::ImageFormat::Jpeg), &origin)?;
         let ego_from_camera = calibration.vehicle_from_optical_camera();
         let lidar_from_camera = match im.global_from_vehicle {
             Some(global_from_vehicle_c) => vehicle_from_global * global_from_vehicle_c * ego_from_camera,
@@ -143,6 +141,7 @@ impl WaymoDataset {
             load.min_distance_m,
         );
         let keyframe_points = points.len();
+        let mut invalid_points_dropped = key.invalid_points_dropped;
         let segment = self.segment_of(index)?;
         let key_from_global = key.global_from_vehicle.inverse();
         for back in 1..load.sweeps {
@@ -156,6 +155,7 @@ impl WaymoDataset {
             let key_from_sweep = key_from_global * sweep.global_from_vehicle;
             let lag_s = ((key.timestamp_micros - sweep.timestamp_micros) as f64 * 1e-6) as f32;
             push_points(&mut points, &sweep, &key_from_sweep, lag_s, load.min_distance_m);
+            invalid_points_dropped += sweep.invalid_points_dropped;
         }
         let cameras = if load.load_images {
             cameras(&key, &path, offset)?
@@ -168,6 +168,7 @@ impl WaymoDataset {
             timestamp_us: key.timestamp_micros,
             lidar: PointCloud { points },
             keyframe_points,
+            invalid_points_dropped,
             ego_from_lidar: Isometry3::identity(),
             global_from_ego: key.global_from_vehicle,
             cameras,
