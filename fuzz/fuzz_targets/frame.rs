@@ -1,15 +1,14 @@
-//! Fuzzes the `Frame` decoder and the range image conversion: arbitrary bytes decoded as a `Frame` proto, then
-//! counted, converted to points and typed. Errors are expected; panics are bugs.
+//! A Waymo `Frame` proto: decode, point counting and conversion, typed calibrations, labels and images.
+//! The body is the shared entry point in `fuzz/entries/data.rs`; errors are expected, panics are bugs.
 #![no_main]
 
-use calico_data::waymo::proto::Frame;
-use calico_data::waymo::{PointConverter, PointOptions, WaymoFrame};
-use libfuzzer_sys::fuzz_target;
-use prost::Message;
+// Links the allocation bound (`calico_fuzz::CappedAllocator`, the global allocator).
+use calico_fuzz as _;
 
-fuzz_target!(|data: &[u8]| {
-    let Ok(frame) = Frame::decode(data) else { return };
-    let mut converter = PointConverter::new();
-    let _ = converter.count(&frame);
-    let _ = WaymoFrame::from_proto(&frame, &PointOptions::official(), &mut converter);
+#[allow(dead_code)]
+#[path = "../entries/data.rs"]
+mod entries;
+
+libfuzzer_sys::fuzz_target!(|data: &[u8]| {
+    entries::frame(data);
 });

@@ -1,22 +1,14 @@
-//! Fuzzes the TFRecord framing: the streaming reader over arbitrary bytes must return records or an error
-//! (naming the source), never panic, never allocate past what the input holds, and accepted records must fit.
+//! TFRecord framing: records or an error naming the source, never more than the input holds.
+//! The body is the shared entry point in `fuzz/entries/data.rs`; errors are expected, panics are bugs.
 #![no_main]
 
-use calico_data::waymo::TfRecordReader;
-use libfuzzer_sys::fuzz_target;
+// Links the allocation bound (`calico_fuzz::CappedAllocator`, the global allocator).
+use calico_fuzz as _;
 
-fuzz_target!(|data: &[u8]| {
-    let mut reader = TfRecordReader::new(data, "fuzz.tfrecord").with_max_record_bytes(1 << 20);
-    let mut framed = 0usize;
-    loop {
-        match reader.next_record() {
-            Ok(Some(record)) => framed += record.len() + 16,
-            Ok(None) => break,
-            Err(e) => {
-                assert!(e.to_string().contains("fuzz.tfrecord"));
-                break;
-            }
-        }
-    }
-    assert!(framed <= data.len());
+#[allow(dead_code)]
+#[path = "../entries/data.rs"]
+mod entries;
+
+libfuzzer_sys::fuzz_target!(|data: &[u8]| {
+    entries::tfrecord(data);
 });

@@ -6,12 +6,13 @@ use std::sync::Arc;
 
 use calico_data::nuscenes::fixture::{FixtureSpec, write_fixture};
 use calico_data::nuscenes::{NuScenes, NuScenesSplit};
-use calico_data::waymo::proto::{self, LaserName};
-use calico_data::waymo::{compress_matrix_float, transform_from_matrix, write_frames};
+use calico_data::waymo::proto;
+use calico_data::waymo::write_frames;
 use calico_data::{
     AnyDataset, DatasetKind, DatasetSpec, LoadOptions, SceneDataset, dataset_exists, open_dataset,
 };
-use nalgebra::Matrix4;
+
+mod common;
 
 fn dir(name: &str) -> PathBuf {
     let d = Path::new(env!("CARGO_TARGET_TMPDIR"))
@@ -24,48 +25,12 @@ fn dir(name: &str) -> PathBuf {
 
 /// A frame with one FRONT laser: a 2 x 8 range image with returns at `ranges` (row 0), uniform inclinations.
 fn frame(context: &str, t_us: i64, ranges: &[f32]) -> proto::Frame {
-    let (h, w) = (2usize, 8usize);
-    let mut image = vec![0.0f32; h * w * 4];
-    for (c, &r) in ranges.iter().enumerate() {
-        image[c * 4..c * 4 + 4].copy_from_slice(&[r, 0.5, 0.0, -1.0]);
-    }
-    let identity = transform_from_matrix(&Matrix4::identity());
-    proto::Frame {
-        context: Some(proto::Context {
-            name: Some(context.into()),
-            laser_calibrations: vec![proto::LaserCalibration {
-                name: Some(LaserName::Front as i32),
-                beam_inclination_min: Some(-0.2),
-                beam_inclination_max: Some(0.2),
-                extrinsic: Some(identity.clone()),
-                ..Default::default()
-            }],
-            ..Default::default()
-        }),
-        timestamp_micros: Some(t_us),
-        pose: Some(identity),
-        lasers: vec![proto::Laser {
-            name: Some(LaserName::Front as i32),
-            ri_return1: Some(proto::RangeImage {
-                range_image_compressed: Some(compress_matrix_float(&image, &[h as i32, w as i32, 4])),
-                ..Default::default()
-            }),
-            ri_return2: None,
-        }],
-        laser_labels: vec![proto::Label {
-            r#box: Some(proto::LabelBox {
-                center_x: Some(3.0),
-                width: Some(1.0),
-                length: Some(2.0),
-                height: Some(1.5),
-                ..Default::default()
-            }),
-            r#type: Some(proto::LabelType::Vehicle as i32),
-            id: Some("car".into()),
-            ..Default::default()
-        }],
+    let calibration = proto::LaserCalibration {
+        beam_inclination_min: Some(-0.2),
+        beam_inclination_max: Some(0.2),
         ..Default::default()
-    }
+    };
+    common::one_laser_frame(context, t_us, calibration, (2, 8), ranges, "car")
 }
 
 fn waymo_spec(root: &Path, min_distance_m: f32) -> DatasetSpec {

@@ -65,4 +65,4 @@ pub use detection::{
 pub use error::{Error, Result};
 pub use report::{DISTANCE_BANDS, Report, evaluate_results_file, report};
 pub use segmentation::{BEVFUSION_THRESHOLDS, SegmentationMetric, SegmentationSummary};
-pub use submission::{Meta, PredictedBox, Results, Submission, read_results, write_results};
+pub use submission::{Meta, PredictedBox, Results, Submission, parse_results, read_results, write_results};

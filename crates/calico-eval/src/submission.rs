@@ -217,7 +217,17 @@ pub fn read_results(path: &Path) -> Result<Submission> {
         path: path.to_path_buf(),
         source,
     })?;
-    let sub: Submission = serde_json::from_slice(&bytes).map_err(|source| Error::Json {
+    parse_results(&bytes, path)
+}
+
+/// Parses and validates the bytes of a results file (`path` names it in errors), as [`read_results`] does.
+///
+/// Non-finite numbers cannot be written in JSON and a number beyond the `f64` range is a JSON error, so every
+/// box value is finite after parsing; [`Submission::validate`] still refuses a non-finite value (and any
+/// other invalid box) by name, for submissions built in memory. Nesting deeper than serde_json's recursion
+/// limit (128) is a JSON error, not a stack overflow.
+pub fn parse_results(bytes: &[u8], path: &Path) -> Result<Submission> {
+    let sub: Submission = serde_json::from_slice(bytes).map_err(|source| Error::Json {
         path: path.to_path_buf(),
         source,
     })?;

@@ -68,6 +68,45 @@ pub fn temporary_path(path: &Path) -> PathBuf {
     parent_of(path).join(format!(".{name}.tmp-{}{ext}", std::process::id()))
 }
 
+/// Removes the temporary files ([`temporary_path`]) that killed processes left in `dir` and, `depth` levels
+/// down, in its sub-folders: a `.<name>.tmp-<pid>…` whose process no longer runs (on Linux, no
+/// `/proc/<pid>`; elsewhere nothing is removed). A temporary of a process that still runs is kept, so a run
+/// beside this one is not disturbed. Returns how many were removed; a folder that does not exist holds none.
+pub fn remove_stale_temporaries(dir: &Path, depth: usize) -> Result<usize> {
+    let proc = Path::new("/proc");
+    if !proc.join("self").exists() {
+        return Ok(0);
+    }
+    let Ok(entries) = fs::read_dir(dir) else {
+        return Ok(0);
+    };
+    let mut removed = 0;
+    for entry in entries {
+        let entry = entry.map_err(io_err("list", dir))?;
+        let path = entry.path();
+        let kind = entry.file_type().map_err(io_err("inspect", &path))?;
+        if kind.is_dir() && depth > 0 {
+            removed += remove_stale_temporaries(&path, depth - 1)?;
+            continue;
+        }
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let pid = name
+            .strip_prefix('.')
+            .and_then(|rest| rest.rsplit_once(".tmp-"))
+            .map(|(_, tail)| tail.split('.').next().unwrap_or_default())
+            .and_then(|pid| pid.parse::<u32>().ok());
+        if let Some(pid) = pid
+            && kind.is_file()
+            && pid != std::process::id()
+            && !proc.join(pid.to_string()).exists()
+        {
+            fs::remove_file(&path).map_err(io_err("remove", &path))?;
+            removed += 1;
+        }
+    }
+    Ok(removed)
+}
+
 /// Writes `bytes` to `path` atomically (creating its folder): a temporary sibling is written, synced to disk
 /// and renamed over `path`.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
@@ -154,6 +193,35 @@ fn remove_any(path: &Path) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn temporaries_of_dead_processes_are_removed_and_others_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let sub = dir.path().join("checkpoints");
+        std::fs::create_dir_all(&sub).unwrap();
+        // pid 4194304 is above Linux's pid_max (2^22), so no process has it.
+        let dead = [
+            dir.path().join(".config.toml.tmp-4194304.toml"),
+            sub.join(".last.safetensors.tmp-4194304.safetensors"),
+        ];
+        let mine = super::temporary_path(&sub.join("final.safetensors"));
+        let kept = [
+            mine.clone(),
+            dir.path().join("config.toml"),
+            dir.path().join(".hidden"),
+            dir.path().join("x.tmp-4194304"),
+        ];
+        for p in dead.iter().chain(&kept) {
+            std::fs::write(p, b"x").unwrap();
+        }
+        assert_eq!(super::remove_stale_temporaries(dir.path(), 1).unwrap(), 2);
+        assert!(dead.iter().all(|p| !p.exists()));
+        assert!(kept.iter().all(|p| p.exists()));
+        assert_eq!(
+            super::remove_stale_temporaries(&dir.path().join("none"), 1).unwrap(),
+            0
+        );
+    }
+
     use super::*;
 
     fn names(dir: &Path) -> Vec<String> {

@@ -67,6 +67,7 @@ impl PoolCache {
         let hash = fnv1a64(format!("{CACHE_FORMAT}\n{json}").as_bytes());
         let dir = cache_root.join(format!("{hash:016x}"));
         std::fs::create_dir_all(&dir).map_err(io_err("create folder", &dir))?;
+        calico_io::remove_stale_temporaries(&dir, 0)?;
         let config_path = dir.join("config.json");
         if !config_path.exists() {
             calico_io::write_atomic(&config_path, json.as_bytes())?;

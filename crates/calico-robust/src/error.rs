@@ -5,13 +5,18 @@ use std::path::PathBuf;
 /// Everything that can go wrong while building a trace library, corrupting a sample or running a harness.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    /// A severity outside `0..=5`.
-    #[error("severity {severity} is out of range 0..={max}")]
+    /// A severity outside the range the caller accepts (`0..=5` for a corruption, `1..=5` for the harness,
+    /// which evaluates the clean data, severity 0, always).
+    #[error("severity {severity} is out of range {min}..={max}{note}")]
     Severity {
         /// The severity asked for.
         severity: u8,
+        /// The smallest severity accepted.
+        min: u8,
         /// The largest severity.
         max: u8,
+        /// Why the range is what it is (empty, or starting with `: `).
+        note: &'static str,
     },
     /// A parameter is outside its documented range.
     #[error("invalid argument: {0}")]

@@ -131,6 +131,7 @@ pub fn sample(seed: u64, with_images: bool) -> Sample {
         timestamp_us: 1_600_000_000_000_000 + seed as i64 * 500_000,
         lidar: PointCloud { points: keyframe },
         keyframe_points,
+        invalid_points_dropped: 0,
         ego_from_lidar,
         global_from_ego: Isometry3::from_parts(
             Translation3::new(400.0, 1100.0, 0.0),

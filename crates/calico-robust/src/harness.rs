@@ -278,6 +278,23 @@ pub struct CorruptionReport {
     pub wall_s: f64,
 }
 
+/// The harness's severities are `1..=MAX_SEVERITY`: severity 0 is the clean data, evaluated always.
+fn check_severities(severities: &[u8]) -> Result<()> {
+    match severities.iter().find(|&&s| s == 0 || s > MAX_SEVERITY) {
+        Some(&severity) => Err(Error::Severity {
+            severity,
+            min: 1,
+            max: MAX_SEVERITY,
+            note: if severity == 0 {
+                ": severity 0 is the clean data, which is always evaluated"
+            } else {
+                ""
+            },
+        }),
+        None => Ok(()),
+    }
+}
+
 /// Evaluates the model on every corruption and severity of `cfg`. The random numbers of a frame depend on the
 /// seed, the corruption and the frame only (not the severity), so higher severities damage a superset.
 pub fn corrupt_run(
@@ -290,12 +307,7 @@ pub fn corrupt_run(
     if samples.is_empty() {
         return Err(Error::InvalidArgument("no samples to corrupt".into()));
     }
-    if let Some(&s) = cfg.severities.iter().find(|&&s| s == 0 || s > MAX_SEVERITY) {
-        return Err(Error::Severity {
-            severity: s,
-            max: MAX_SEVERITY,
-        });
-    }
+    check_severities(&cfg.severities)?;
     let clean_nds = model.nds(samples, &predict_chunked(model, samples)?)?;
     let has_cameras = samples.iter().all(|s| !s.cameras.is_empty());
     let motions = EgoMotion::for_sequence(samples);
@@ -409,4 +421,29 @@ pub fn corruption_errors(model: &CorruptionReport, reference: &CorruptionReport)
         rows,
         undefined,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn severity_errors_state_the_range_they_check() {
+        assert!(check_severities(&[1, 3, MAX_SEVERITY]).is_ok());
+        let zero = check_severities(&[1, 0]).unwrap_err().to_string();
+        assert!(
+            zero.contains("out of range 1..=5") && zero.contains("clean data"),
+            "{zero}"
+        );
+        let six = check_severities(&[6]).unwrap_err().to_string();
+        assert_eq!(six, "severity 6 is out of range 1..=5");
+        let ctx = CorruptionContext::hdl32e(EgoMotion::default());
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let sample = crate::fixture::sample(1, false);
+        let err = Corruption::ALL[0]
+            .apply(&sample, 6, &ctx, &mut rng)
+            .unwrap_err()
+            .to_string();
+        assert_eq!(err, "severity 6 is out of range 0..=5");
+    }
 }

@@ -53,7 +53,9 @@ pub struct TableSummary {
 pub fn run_table(cfg: &TableConfig, out: &Path, observer: &mut dyn TableObserver) -> Result<TableSummary> {
     cfg.validate()?;
     let t0 = Instant::now();
+    calico_train::check_output_folder(out, "table.toml")?;
     std::fs::create_dir_all(out).map_err(calico_io::io_err("create folder", out))?;
+    calico_io::remove_stale_temporaries(out, 0)?;
     let cfg_path = out.join("table.toml");
     if cfg_path.exists() {
         let stored = TableConfig::load(&cfg_path)?;
@@ -145,6 +147,13 @@ fn pretrain(cfg: &TableConfig, method: Method, out: &Path) -> Result<()> {
             .join(Stage::Prc.name());
         let dst = dir.join(Stage::Prc.name());
         if src.join("checkpoints").join("final.safetensors").is_file() && !dst.exists() {
+            // The run's config first, as the run itself would write it, so that the folder is a run folder
+            // (`calico_train::check_output_folder`) before the stage lands in it.
+            let config = dir.join("config.toml");
+            if !config.is_file() {
+                std::fs::create_dir_all(&dir).map_err(calico_io::io_err("create folder", &dir))?;
+                calico_io::write_atomic(&config, pcfg.to_toml()?.as_bytes())?;
+            }
             copy_stage(&src, &dst)?;
         }
     }

@@ -11,6 +11,10 @@
 //!   the command line, the exit status and the end of its output.
 //! - [`runs`]: what two training runs left on disk, compared ([`runs::checkpoint_weights`],
 //!   [`runs::relative_weight_difference`], [`runs::files_under`]).
+//! - [`alloc`]: [`alloc::CountingAllocator`] and [`alloc::peak_bytes_during`], for tests that assert a
+//!   reader refuses an absurd size without allocating for it.
+//! - [`fuzz`]: [`fuzz::replay_regressions`], which runs the inputs the fuzzer found (`fuzz/regressions/`)
+//!   through a target's entry point, and [`fuzz::damaged_copies`] of genuine inputs.
 //! - [`envs`]: the environments the tests share ([`envs::NUSCENES_DEVKIT`], [`envs::WAYMO_PROTOS`],
 //!   [`envs::WAYMO_METRICS`], [`envs::SPCONV`]).
 //!
@@ -32,8 +36,10 @@
 #![deny(missing_docs)]
 #![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
 
+pub mod alloc;
 pub mod envs;
 mod error;
+pub mod fuzz;
 mod python;
 pub mod runs;
 

@@ -2,8 +2,9 @@
 //!
 //! Layout: tensors `model.<var>` (the weights, named as in the `VarMap`, i.e. BEVFusion's checkpoint keys),
 //! `optim.m.<var>` and `optim.v.<var>` (AdamW moments); the safetensors metadata holds `calico.step`,
-//! `calico.epoch`, `calico.rng` (the ChaCha8 seed, stream and word position) and `calico.extra` (JSON), written
-//! in sorted key order, so the same state gives the same bytes.
+//! `calico.epoch`, `calico.rng` (the ChaCha8 seed, stream and word position), `calico.extra` (JSON) and
+//! `calico.crc32c` (over the other metadata and every tensor's bytes, checked on restore: a damaged file is a
+//! named error), written in sorted key order, so the same state gives the same bytes.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -114,7 +115,22 @@ pub fn save_checkpoint(
     Ok(write_atomic(path, &bytes)?)
 }
 
-/// Puts `metadata` into the header of a safetensors buffer written without it, keys in sorted order.
+/// The metadata key of a checkpoint's CRC-32C (hex) over its other metadata (as sorted JSON) and its data
+/// section (every tensor's bytes), so that a flipped bit or a partial copy of the weights, the step or the RNG
+/// state is a named error on restore, not a silently different run.
+const CRC_KEY: &str = "calico.crc32c";
+
+/// The CRC-32C of `metadata` (without [`CRC_KEY`], as sorted JSON) followed by `data`, in hex.
+fn checksum(metadata: &BTreeMap<String, String>, data: &[u8]) -> serde_json::Result<String> {
+    let md = serde_json::to_string(metadata)?;
+    Ok(format!(
+        "{:08x}",
+        crc32c::crc32c_append(crc32c::crc32c(md.as_bytes()), data)
+    ))
+}
+
+/// Puts `metadata` and the checkpoint's CRC-32C ([`CRC_KEY`]) into the header of a safetensors buffer written
+/// without them, keys in sorted order.
 ///
 /// `safetensors::serialize` takes the metadata as a `HashMap` and writes it in that map's (per-process random)
 /// order, so the same weights gave different bytes from run to run. The tensor entries keep the crate's order
@@ -140,7 +156,13 @@ fn with_sorted_metadata(
     let rest = header
         .strip_prefix('{')
         .ok_or("serialized header is not a JSON object")?;
-    let md = serde_json::to_string(metadata).map_err(|e| e.to_string())?;
+    let mut metadata: BTreeMap<String, String> = metadata
+        .iter()
+        .map(|(k, v)| ((*k).to_owned(), v.clone()))
+        .collect();
+    let crc = checksum(&metadata, &bytes[end..]).map_err(|e| e.to_string())?;
+    metadata.insert(CRC_KEY.to_owned(), crc);
+    let md = serde_json::to_string(&metadata).map_err(|e| e.to_string())?;
     let sep = if rest.trim_start().starts_with('}') {
         ""
     } else {
@@ -169,12 +191,41 @@ impl LoadedCheckpoint {
     /// Reads and validates a checkpoint written by [`save_checkpoint`].
     pub fn read(path: &Path, device: &Device) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(io_err("read", path))?;
+        Self::from_bytes(&bytes, path, device)
+    }
+
+    /// Validates and loads the bytes of a checkpoint file (`path` names it in errors), as [`LoadedCheckpoint::read`]
+    /// does.
+    ///
+    /// Nothing is sized from the file before it is checked: the safetensors header length must fit in the bytes
+    /// there (and under the crate's 100 MB header limit), every tensor's shape times its dtype size must equal
+    /// its byte range, and the ranges must tile the data exactly (`safetensors::SafeTensors::read_metadata`);
+    /// only then are tensors copied, each from bytes that are really there. Non-finite weights or moments are
+    /// refused ([`Error::BadCheckpoint`] naming the tensor), so a checkpoint never restores a NaN.
+    pub fn from_bytes(bytes: &[u8], path: &Path, device: &Device) -> Result<Self> {
         let bad = |reason: String| Error::BadCheckpoint {
             path: path.to_path_buf(),
             reason,
         };
-        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+        let (header_len, header) =
+            safetensors::SafeTensors::read_metadata(bytes).map_err(|e| bad(e.to_string()))?;
         let md = header.metadata().clone().unwrap_or_default();
+        // Checkpoints written before the checksum existed have none; every one written since is checked.
+        if let Some(stored) = md.get(CRC_KEY) {
+            let data = bytes.get(header_len.saturating_add(8)..).unwrap_or_default();
+            let others: BTreeMap<String, String> = md
+                .iter()
+                .filter(|(k, _)| k.as_str() != CRC_KEY)
+                .map(|(k, v)| (k.clone(), v.clone()))
+                .collect();
+            let computed = checksum(&others, data).map_err(|e| bad(e.to_string()))?;
+            if &computed != stored {
+                return Err(bad(format!(
+                    "its metadata and weights do not match its CRC-32C ({computed}, stored {stored}): the file \
+                     is damaged (a flipped bit or a partial copy)"
+                )));
+            }
+        }
         let field = |key: &str| md.get(key).ok_or_else(|| bad(format!("metadata lacks `{key}`")));
         let meta = CheckpointMeta {
             step: field("calico.step")?
@@ -188,7 +239,18 @@ impl LoadedCheckpoint {
             extra: serde_json::from_str(field("calico.extra")?)
                 .map_err(|e| bad(format!("calico.extra: {e}")))?,
         };
-        let tensors = candle_core::safetensors::load_buffer(&bytes, device)?;
+        let tensors = candle_core::safetensors::load_buffer(bytes, device).map_err(|e| bad(e.to_string()))?;
+        for (name, t) in &tensors {
+            let finite = t
+                .to_dtype(candle_core::DType::F64)
+                .and_then(|t| t.flatten_all()?.to_vec1::<f64>())
+                .map_err(|e| bad(format!("`{name}`: {e}")))?
+                .iter()
+                .all(|v| v.is_finite());
+            if !finite {
+                return Err(bad(format!("`{name}` holds a NaN or infinite value")));
+            }
+        }
         Ok(Self {
             path: path.to_path_buf(),
             meta,

@@ -321,4 +321,22 @@ mod tests {
         let err = load(&missing, positive_epochs).unwrap_err().to_string();
         assert!(err.contains("missing.toml"), "{err}");
     }
+
+    #[test]
+    fn deep_nesting_and_huge_documents_are_errors_not_crashes() {
+        // 100 000 nested arrays or inline tables: toml's parser refuses deep nesting (a recursion limit), so a
+        // hostile config is a named error, never a stack overflow.
+        for deep in [
+            format!("name = {}{}", "[".repeat(100_000), "]".repeat(100_000)),
+            format!("name = {}{}", "{a = ".repeat(100_000), "}".repeat(100_000)),
+            format!("[a.{}c]", "b.".repeat(100_000)),
+        ] {
+            let err = from_toml_str(&deep, Path::new("deep.toml"), positive_epochs).unwrap_err();
+            assert!(err.to_string().contains("deep.toml"), "{err}");
+        }
+        // A dotted override 100 000 keys deep names itself.
+        let key = vec!["train"; 100_000].join(".");
+        let err = apply(&[format!("{key}=1").as_str()]).unwrap_err();
+        assert!(matches!(err, Error::BadOverride { .. }), "{err}");
+    }
 }

@@ -61,6 +61,27 @@ pub enum Error {
         /// The run folder.
         path: PathBuf,
     },
+    /// The folder asked to hold a new run holds something else (no `config.toml`, other files): it is never
+    /// written into, so a mistyped `--run` cannot scatter a run among a dataset's tables.
+    #[error(
+        "run folder {path}: not a calico run (it holds `{entry}` and no {marker}); pick an empty or new folder"
+    )]
+    NotARun {
+        /// The folder.
+        path: PathBuf,
+        /// One of the entries it holds.
+        entry: String,
+        /// The file a folder of this kind of run always holds (`config.toml`, a table's `table.toml`).
+        marker: &'static str,
+    },
+    /// An entry of a run folder is a symbolic link: a run never writes through one out of its folder.
+    #[error("run folder {path}: `{entry}` is a symbolic link; a run folder holds only its own files")]
+    SymlinkInRun {
+        /// The folder.
+        path: PathBuf,
+        /// The link's name.
+        entry: String,
+    },
     /// The config stored in a run folder is not the config the run is resumed with.
     #[error("run folder {path}: config.toml differs from the config to resume with")]
     ConfigDiffers {

@@ -72,7 +72,9 @@ pub use device::DeviceSpec;
 pub use dist::{BUCKET_FLOATS, average_gradients, broadcast_vars};
 pub use error::{Error, Result};
 pub use exports::{EXPORTS_FILE, ExportedPart, Exports};
-pub use lifecycle::{Existing, Observer, OpenRun, RunKind, RunOptions, Silent, read_summary, resume};
+pub use lifecycle::{
+    Existing, Observer, OpenRun, RunKind, RunOptions, Silent, check_output_folder, read_summary, resume,
+};
 pub use optim::{AdamW, AdamWConfig, CosineSchedule, StepStats, named_vars};
 pub use order::{batch_rng, derive_seed, epoch_order, steps_per_epoch};
 pub use phase::{Feed, NamedFault, Phase, PhaseOutcome, PhaseState, PhaseSummary, PhaseTag};

@@ -159,10 +159,13 @@ impl OpenRun {
         C: Serialize + PartialEq,
         E: From<Error>,
     {
+        check_output_folder(root, "config.toml")?;
         std::fs::create_dir_all(root)
             .map_err(calico_io::io_err("create folder", root))
             .map_err(Error::from)?;
         let lock = lock_run_folder(root, kind.name())?;
+        // What a killed run was writing when it died (its stages and checkpoints are two levels down).
+        calico_io::remove_stale_temporaries(root, 2).map_err(Error::from)?;
         let config_path = root.join("config.toml");
         let resumed = config_path.exists();
         if resumed {
@@ -224,6 +227,43 @@ impl OpenRun {
     }
 }
 
+/// Refuses, before anything is created in it, a folder that cannot hold a run: one that holds entries but not
+/// `marker` ([`Error::NotARun`]; only the `run.lock` a run takes before it writes its config is allowed beside
+/// nothing else), or one with a symbolic link among its entries ([`Error::SymlinkInRun`]), so that a mistyped
+/// `--run` or `--out` never writes among a dataset's files or through a link out of its folder. A folder that
+/// does not exist yet is fine. Training runs check for `config.toml` ([`OpenRun::open`]); the table for its
+/// `table.toml`.
+pub fn check_output_folder(root: &Path, marker: &'static str) -> Result<()> {
+    let Ok(entries) = std::fs::read_dir(root) else {
+        return Ok(());
+    };
+    let mut names = Vec::new();
+    for entry in entries {
+        let entry = entry.map_err(calico_io::io_err("list", root))?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let kind = entry
+            .file_type()
+            .map_err(calico_io::io_err("inspect", &entry.path()))?;
+        if kind.is_symlink() {
+            return Err(Error::SymlinkInRun {
+                path: root.to_path_buf(),
+                entry: name,
+            });
+        }
+        names.push(name);
+    }
+    names.sort();
+    let holds_marker = names.iter().any(|n| n == marker);
+    match names.into_iter().find(|n| n != "run.lock") {
+        Some(entry) if !holds_marker => Err(Error::NotARun {
+            path: root.to_path_buf(),
+            entry,
+            marker,
+        }),
+        _ => Ok(()),
+    }
+}
+
 /// Continues the run in `root` with the config stored there: `load` reads `<root>/config.toml`, `run` runs it
 /// with `options` switched to [`Existing::Resume`].
 pub fn resume<C, R, E>(
@@ -266,6 +306,47 @@ mod tests {
 
     fn load(path: &Path) -> Result<Cfg> {
         crate::config::load(path, |_: &Cfg| Ok(()))
+    }
+
+    #[test]
+    fn a_folder_that_is_not_a_run_is_refused_before_anything_is_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let dataset = dir.path().join("dataset");
+        std::fs::create_dir_all(dataset.join("v1.0-mini")).unwrap();
+        std::fs::write(dataset.join("v1.0-mini/sample.json"), "[]").unwrap();
+        let cfg = Cfg { seed: 3 };
+        let err =
+            OpenRun::open(&dataset, &cfg, RunKind::Pretraining, &RunOptions::default(), load).unwrap_err();
+        assert!(
+            matches!(err, Error::NotARun { ref entry, .. } if entry == "v1.0-mini"),
+            "{err}"
+        );
+        assert!(err.to_string().contains("not a calico run"), "{err}");
+        let mut left: Vec<_> = std::fs::read_dir(&dataset)
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name())
+            .collect();
+        left.sort();
+        assert_eq!(left, ["v1.0-mini"], "nothing was written into the dataset");
+        // An empty folder, and a folder where a run stopped after taking its lock, are fine.
+        let empty = dir.path().join("empty");
+        std::fs::create_dir_all(&empty).unwrap();
+        assert!(OpenRun::open(&empty, &cfg, RunKind::Pretraining, &RunOptions::default(), load).is_ok());
+        let locked = dir.path().join("locked");
+        std::fs::create_dir_all(&locked).unwrap();
+        std::fs::write(locked.join("run.lock"), "").unwrap();
+        assert!(OpenRun::open(&locked, &cfg, RunKind::Pretraining, &RunOptions::default(), load).is_ok());
+        // A link among a run folder's entries is refused, even in a run that exists.
+        let linked = dir.path().join("linked");
+        drop(OpenRun::open(&linked, &cfg, RunKind::Pretraining, &RunOptions::default(), load).unwrap());
+        std::os::unix::fs::symlink(dir.path(), linked.join("checkpoints")).unwrap();
+        let err =
+            OpenRun::open(&linked, &cfg, RunKind::Pretraining, &RunOptions::resuming(), load).unwrap_err();
+        assert!(
+            matches!(err, Error::SymlinkInRun { ref entry, .. } if entry == "checkpoints"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -265,7 +265,8 @@ fn the_same_state_gives_the_same_checkpoint_bytes_with_sorted_metadata() {
     assert_eq!(n % 8, 0);
     let header = std::str::from_utf8(&files[0][8..8 + n]).unwrap();
     assert!(
-        header.starts_with(r#"{"__metadata__":{"calico.epoch":"0","calico.extra":"#),
+        header.starts_with(r#"{"__metadata__":{"calico.crc32c":""#)
+            && header.contains(r#"","calico.epoch":"0","calico.extra":"#),
         "{header}"
     );
     let keys: Vec<usize> = ["calico.epoch", "calico.extra", "calico.rng", "calico.step"]

@@ -228,7 +228,9 @@ fn check(severity: u8) -> Result<usize> {
     if severity > MAX_SEVERITY {
         return Err(Error::Severity {
             severity,
+            min: 0,
             max: MAX_SEVERITY,
+            note: "",
         });
     }
     Ok(usize::from(severity))

@@ -1,0 +1,14 @@
+//! A camera image (JPEG / PNG) decoded under calico-data's size limits.
+//! The body is the shared entry point in `fuzz/entries/data.rs`; errors are expected, panics are bugs.
+#![no_main]
+
+// Links the allocation bound (`calico_fuzz::CappedAllocator`, the global allocator).
+use calico_fuzz as _;
+
+#[allow(dead_code)]
+#[path = "../entries/data.rs"]
+mod entries;
+
+libfuzzer_sys::fuzz_target!(|data: &[u8]| {
+    entries::image(data);
+});

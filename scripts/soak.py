@@ -1,0 +1,277 @@
+#!/usr/bin/env python3
+"""Kill -9 soak: runs a calico command uninterrupted once (the reference), then again with SIGKILL at seeded random
+moments and a resume after each kill, and checks that what the killed run finally leaves equals the reference.
+
+    scripts/soak.py [--xtask target/debug/xtask] [--work /tmp/calico-soak] [--kills 20] [--seed 0]
+                    [--commands pool,pretrain,finetune,table] [--threads 2]
+
+Per command (all on the built-in synthetic world, `data/synthetic`, made by the first one that needs it):
+
+- `pool`      `xtask pool --root data/synthetic --cache C`, rerun as is (finished keyframes are reused).
+- `pretrain`  the default `xtask pretrain --run R`, resumed with `xtask pretrain --resume R`.
+- `finetune`  the default `xtask finetune --init <the reference pre-training> --out R`, resumed with `--resume R`.
+- `table`     `xtask table --quick --out T --rows rand-l,prc`, rerun as is (finished cells are reused).
+
+After every kill, before the resume, the folder is checked for partial files a reader would take for finished
+ones: every `*.json` parses, every `*.safetensors` has a whole safetensors header whose tensors fill the file,
+every line of every `*.jsonl` parses, and no `.tmp` file of an atomic write is left under a final name. At the
+end every file of the reference is compared with the killed run's: byte for byte (checkpoints, region ids, TOML,
+plots), JSON with wall-clock fields (`*_s`, `*_per_s`) and the fields that say what this attempt did (a resumed
+run's `start_step`, `pooled`) left out and the run folder's own path replaced by the reference's.
+
+Then one attempt with a full disk (every file limited to half the size of the reference's largest, through
+RLIMIT_FSIZE): it must stop with an error naming the failed write and leave no partial file; the resume after it
+must still end identical to the reference.
+
+Kill moments are uniform in [0.2 s, k * (the reference's wall time)], k = 2 / kills, so the kills land all
+along the run (startup, steps, checkpoint writes, evaluation, exports). Prints one line per kill and a summary
+line per command; writes `<work>/soak.json`; exits 1 on any difference or partial file.
+"""
+
+import argparse
+import json
+import os
+import random
+import resource
+import signal
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+VOLATILE_SUFFIXES = ("_s", "_per_s")
+# What a resumed attempt did rather than what the run holds: its start step, how many keyframes it pooled or
+# found cached, and the pooling statistics of the keyframes it computed (`*_computed_frames`).
+VOLATILE_KEYS = {"start_step", "pooled", "computed", "cached"}
+VOLATILE_PARTS = ("_computed_frames", "pool_ms_")
+
+
+def commands(work: Path, ref_pretrain: Path):
+    """name -> (fresh(folder), resume(folder), folder name)."""
+    world = "data/synthetic"
+    return {
+        "pool": (
+            lambda d: ["pool", "--root", world, "--version", "v1.0-trainval", "--cache", str(d)],
+            lambda d: ["pool", "--root", world, "--version", "v1.0-trainval", "--cache", str(d)],
+        ),
+        "pretrain": (
+            lambda d: ["pretrain", "--run", str(d)],
+            lambda d: ["pretrain", "--resume", str(d)],
+        ),
+        "finetune": (
+            lambda d: ["finetune", "--init", str(ref_pretrain), "--out", str(d)],
+            lambda d: ["finetune", "--resume", str(d)],
+        ),
+        "table": (
+            lambda d: ["table", "--quick", "--rows", "rand-l,prc", "--out", str(d)],
+            lambda d: ["table", "--quick", "--rows", "rand-l,prc", "--out", str(d)],
+        ),
+    }
+
+
+def start(xtask, args, log, threads, file_limit=None):
+    env = dict(os.environ, CANDLE_NUM_THREADS=str(threads), RAYON_NUM_THREADS=str(threads), RUST_BACKTRACE="0")
+
+    def limit():
+        # A full disk, as a process sees it: writes past `file_limit` bytes fail with EFBIG (SIGXFSZ ignored).
+        if file_limit is not None:
+            signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+            resource.setrlimit(resource.RLIMIT_FSIZE, (file_limit, file_limit))
+
+    return subprocess.Popen(
+        [xtask, *args], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True,
+        preexec_fn=limit,
+    )
+
+
+def disk_full(xtask, args, work, name, threads, limit, folder):
+    """Runs `args` with files limited to `limit` bytes: it must fail, with an error that names a file of
+    `folder` and says why."""
+    out = work / f"{name}.disk-full.log"
+    with open(out, "w") as log:
+        rc = start(xtask, args, log, threads, file_limit=limit).wait()
+    text = out.read_text()
+    named = "File too large" in text and str(folder) in text
+    return {"exit_code": rc, "error_names_the_failed_write": named and rc != 0,
+            "last_lines": text.strip().splitlines()[-3:]}
+
+
+def run_to_end(xtask, args, log, threads):
+    t0 = time.monotonic()
+    p = start(xtask, args, log, threads)
+    rc = p.wait()
+    if rc != 0:
+        raise SystemExit(f"soak: xtask {' '.join(args)} failed with {rc}; see {log.name}")
+    return time.monotonic() - t0
+
+
+def safetensors_whole(path: Path):
+    data = path.read_bytes()
+    if len(data) < 8:
+        return "shorter than the 8-byte header length"
+    (n,) = struct.unpack("<Q", data[:8])
+    if 8 + n > len(data):
+        return f"header length {n} runs past the end"
+    try:
+        header = json.loads(data[8 : 8 + n])
+    except ValueError as e:
+        return f"header is not JSON: {e}"
+    end = max((v["data_offsets"][1] for k, v in header.items() if k != "__metadata__"), default=0)
+    if 8 + n + end != len(data):
+        return f"tensors end at {8 + n + end}, file has {len(data)} bytes"
+    return None
+
+
+def partial_files(folder: Path):
+    bad = []
+    for p in sorted(folder.rglob("*")):
+        if not p.is_file():
+            continue
+        why = None
+        try:
+            if p.suffix == ".json":
+                json.loads(p.read_text())
+            elif p.suffix == ".jsonl":
+                for i, line in enumerate(p.read_text().splitlines()):
+                    try:
+                        json.loads(line)
+                    except ValueError:
+                        why = f"line {i + 1} is not JSON"
+                        break
+            elif p.suffix == ".safetensors":
+                why = safetensors_whole(p)
+        except (ValueError, OSError) as e:
+            why = str(e)
+        if why:
+            bad.append(f"{p.relative_to(folder)}: {why}")
+    return bad
+
+
+def normalised(value, own: str, ref: str):
+    if isinstance(value, dict):
+        return {
+            k: normalised(v, own, ref)
+            for k, v in value.items()
+            if not (k.endswith(VOLATILE_SUFFIXES) or k in VOLATILE_KEYS or any(x in k for x in VOLATILE_PARTS))
+        }
+    if isinstance(value, list):
+        return [normalised(v, own, ref) for v in value]
+    if isinstance(value, str):
+        return value.replace(own, ref)
+    return value
+
+
+def compare(ref: Path, got: Path):
+    diffs = []
+    names = {p.relative_to(ref) for p in ref.rglob("*") if p.is_file()}
+    names |= {p.relative_to(got) for p in got.rglob("*") if p.is_file()}
+    for rel in sorted(names):
+        if rel.name == "run.lock" or rel.name.endswith(".log"):
+            continue
+        a, b = ref / rel, got / rel
+        if not a.exists() or not b.exists():
+            diffs.append(f"{rel}: only in {'the killed run' if b.exists() else 'the reference'}")
+            continue
+        if rel.suffix in (".json", ".jsonl"):
+            load = (
+                (lambda p: [json.loads(line) for line in p.read_text().splitlines()])
+                if rel.suffix == ".jsonl"
+                else (lambda p: json.loads(p.read_text()))
+            )
+            if normalised(load(a), str(ref), str(ref)) != normalised(load(b), str(got), str(ref)):
+                diffs.append(f"{rel}: values differ")
+        elif rel.suffix == ".toml":
+            if a.read_text().replace(str(ref), "") != b.read_text().replace(str(got), ""):
+                diffs.append(f"{rel}: text differs")
+        elif a.read_bytes() != b.read_bytes():
+            diffs.append(f"{rel}: bytes differ")
+    return diffs
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--xtask", default=str(ROOT / "target/debug/xtask"))
+    ap.add_argument("--work", default="/tmp/calico-soak")
+    ap.add_argument("--kills", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--commands", default="pool,pretrain,finetune,table")
+    ap.add_argument("--threads", type=int, default=2)
+    a = ap.parse_args()
+    work = Path(a.work).resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    rng = random.Random(a.seed)
+    ref_pretrain = work / "pretrain-ref"
+    table = commands(work, ref_pretrain)
+    wanted = a.commands.split(",")
+    if "finetune" in wanted and "pretrain" not in wanted and not (ref_pretrain / "summary.json").is_file():
+        wanted.insert(0, "pretrain")
+    report, failed = {}, False
+    for name in wanted:
+        fresh, resume = table[name]
+        ref, got = work / f"{name}-ref", work / f"{name}-killed"
+        log = open(work / f"{name}.log", "w")
+        done = work / f"{name}-ref.wall_s"
+        if not done.is_file():
+            subprocess.run(["rm", "-rf", str(ref)], check=True)
+            ref_s = run_to_end(a.xtask, fresh(ref), log, a.threads)
+            done.write_text(f"{ref_s}\n")
+        ref_s = float(done.read_text())
+        subprocess.run(["rm", "-rf", str(got)], check=True)
+        kills, partial, finished_early = 0, [], 0
+        attempt = 0
+        t0 = time.monotonic()
+        while kills < a.kills:
+            args = fresh(got) if attempt == 0 or not got.exists() else resume(got)
+            attempt += 1
+            delay = rng.uniform(0.2, max(0.5, 2.0 * ref_s / a.kills))
+            p = start(a.xtask, args, log, a.threads)
+            try:
+                p.wait(timeout=delay)
+                finished_early += 1
+                if p.returncode != 0:
+                    raise SystemExit(f"soak: {name} attempt {attempt} failed with {p.returncode}; see {log.name}")
+                # It finished before the kill: start over from an empty folder so that kills keep landing.
+                print(f"{name}: attempt {attempt} finished within {delay:.1f} s; starting over", flush=True)
+                subprocess.run(["rm", "-rf", str(got)], check=True)
+                attempt = 0
+                continue
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+            kills += 1
+            bad = partial_files(got) if got.exists() else []
+            partial += bad
+            print(f"{name}: kill {kills} at {delay:.1f} s of attempt {attempt}" + (f": PARTIAL {bad}" if bad else ""),
+                  flush=True)
+        # The disk fills up: every file is limited to half the reference's largest, so a checkpoint (or the
+        # largest output) cannot be written; the run must stop with an error naming the failed write, leave no
+        # partial file, and resume once there is room.
+        largest = max(p.stat().st_size for p in ref.rglob("*") if p.is_file())
+        full = disk_full(a.xtask, resume(got) if got.exists() else fresh(got), work, name, a.threads, largest // 2, got)
+        full["partial_files"] = partial_files(got) if got.exists() else []
+        partial += full["partial_files"]
+        print(f"{name}: disk full: exit {full['exit_code']}, {full['last_lines'][-1:]}", flush=True)
+        args = resume(got) if got.exists() else fresh(got)
+        run_to_end(a.xtask, args, log, a.threads)
+        diffs = compare(ref, got)
+        report[name] = {
+            "kills": kills,
+            "attempts_finished_before_their_kill": finished_early,
+            "partial_files": partial,
+            "differences": diffs,
+            "reference_wall_s": round(ref_s, 1),
+            "soak_wall_s": round(time.monotonic() - t0, 1),
+        }
+        report[name]["disk_full"] = full
+        ok = not diffs and not partial and full["error_names_the_failed_write"]
+        failed |= not ok
+        print(f"{name}: {kills} kills, final state {'identical to' if ok else 'DIFFERS from'} the reference"
+              + ("" if ok else f": {diffs + partial}"), flush=True)
+    (work / "soak.json").write_text(json.dumps(report, indent=2) + "\n")
+    sys.exit(1 if failed else 0)
+
+
+if __name__ == "__main__":
+    main()
