@@ -23,8 +23,9 @@ Then one attempt with a full disk (every file limited to half the size of the re
 RLIMIT_FSIZE): it must stop with an error naming the failed write and leave no partial file; the resume after it
 must still end identical to the reference.
 
-Kill moments are uniform in [0.2 s, k * (the reference's wall time)], k = 2 / kills, so the kills land all
-along the run (startup, steps, checkpoint writes, evaluation, exports). Prints one line per kill and a summary
+Kill moments are uniform in [0.2 s, max(2 R / kills, min(R, 60 s))] after each attempt starts, R the reference's
+wall time, so that they land all along the run (startup, world generation, steps, checkpoint writes,
+evaluation, exports) and an attempt still gets past a stage that is only kept when it finishes. Prints one line per kill and a summary
 line per command; writes `<work>/soak.json`; exits 1 on any difference or partial file.
 """
 
@@ -225,7 +226,7 @@ def main():
         while kills < a.kills:
             args = fresh(got) if attempt == 0 or not got.exists() else resume(got)
             attempt += 1
-            delay = rng.uniform(0.2, max(0.5, 2.0 * ref_s / a.kills))
+            delay = rng.uniform(0.2, max(0.5, 2.0 * ref_s / a.kills, min(ref_s, 60.0)))
             p = start(a.xtask, args, log, a.threads)
             try:
                 p.wait(timeout=delay)

@@ -68,8 +68,8 @@ pub fn temporary_path(path: &Path) -> PathBuf {
     parent_of(path).join(format!(".{name}.tmp-{}{ext}", std::process::id()))
 }
 
-/// Removes the temporary files ([`temporary_path`]) that killed processes left in `dir` and, `depth` levels
-/// down, in its sub-folders: a `.<name>.tmp-<pid>…` whose process no longer runs (on Linux, no
+/// Removes the temporary files and folders ([`temporary_path`]) that killed processes left in `dir` and,
+/// `depth` levels down, in its sub-folders: a `.<name>.tmp-<pid>…` whose process no longer runs (on Linux, no
 /// `/proc/<pid>`; elsewhere nothing is removed). A temporary of a process that still runs is kept, so a run
 /// beside this one is not disturbed. Returns how many were removed; a folder that does not exist holds none.
 pub fn remove_stale_temporaries(dir: &Path, depth: usize) -> Result<usize> {
@@ -85,10 +85,6 @@ pub fn remove_stale_temporaries(dir: &Path, depth: usize) -> Result<usize> {
         let entry = entry.map_err(io_err("list", dir))?;
         let path = entry.path();
         let kind = entry.file_type().map_err(io_err("inspect", &path))?;
-        if kind.is_dir() && depth > 0 {
-            removed += remove_stale_temporaries(&path, depth - 1)?;
-            continue;
-        }
         let name = entry.file_name().to_string_lossy().into_owned();
         let pid = name
             .strip_prefix('.')
@@ -96,12 +92,18 @@ pub fn remove_stale_temporaries(dir: &Path, depth: usize) -> Result<usize> {
             .map(|(_, tail)| tail.split('.').next().unwrap_or_default())
             .and_then(|pid| pid.parse::<u32>().ok());
         if let Some(pid) = pid
-            && kind.is_file()
             && pid != std::process::id()
             && !proc.join(pid.to_string()).exists()
         {
-            fs::remove_file(&path).map_err(io_err("remove", &path))?;
+            // A folder is the temporary of `replace_atomic` (a world being generated, say).
+            if kind.is_dir() {
+                fs::remove_dir_all(&path).map_err(io_err("remove", &path))?;
+            } else {
+                fs::remove_file(&path).map_err(io_err("remove", &path))?;
+            }
             removed += 1;
+        } else if kind.is_dir() && depth > 0 {
+            removed += remove_stale_temporaries(&path, depth - 1)?;
         }
     }
     Ok(removed)
@@ -203,6 +205,9 @@ mod tests {
             dir.path().join(".config.toml.tmp-4194304.toml"),
             sub.join(".last.safetensors.tmp-4194304.safetensors"),
         ];
+        let world = dir.path().join(".world-train.tmp-4194304");
+        std::fs::create_dir_all(world.join("samples")).unwrap();
+        std::fs::write(world.join("samples/a.jpg"), b"x").unwrap();
         let mine = super::temporary_path(&sub.join("final.safetensors"));
         let kept = [
             mine.clone(),
@@ -213,8 +218,8 @@ mod tests {
         for p in dead.iter().chain(&kept) {
             std::fs::write(p, b"x").unwrap();
         }
-        assert_eq!(super::remove_stale_temporaries(dir.path(), 1).unwrap(), 2);
-        assert!(dead.iter().all(|p| !p.exists()));
+        assert_eq!(super::remove_stale_temporaries(dir.path(), 1).unwrap(), 3);
+        assert!(dead.iter().all(|p| !p.exists()) && !world.exists());
         assert!(kept.iter().all(|p| p.exists()));
         assert_eq!(
             super::remove_stale_temporaries(&dir.path().join("none"), 1).unwrap(),
