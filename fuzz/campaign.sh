@@ -7,7 +7,7 @@
 # of CPU time (user + system, all threads), then interrupts it (SIGINT: libFuzzer prints its final stats). A
 # crash, a hang (-timeout) or an allocation over the bound (calico_fuzz::CappedAllocator, -rss_limit_mb) stops
 # it early, with the input under fuzz/artifacts/TARGET/. The CPU time adds up over runs in
-# fuzz/logs/TARGET.cpu_s, so a campaign stopped for a fix continues where it was. The summary line
+# fuzz/logs/TARGET.cpu_s (rewritten every 15 s), so a campaign stopped for a fix, or killed, continues where it was. The summary line
 # (date, target, cpu_s, execs, corpus files, artifacts, wall_s of this run) is appended to fuzz/logs/campaigns.tsv.
 set -euo pipefail
 target=$1
@@ -17,6 +17,10 @@ mkdir -p logs "corpus/$target" "artifacts/$target" "seeds/$target"
 log="logs/$target.log"
 bin="target/x86_64-unknown-linux-gnu/release/$target"
 spent=$(cat "logs/$target.cpu_s" 2>/dev/null || echo 0)
+if (( spent >= budget_s )); then
+    echo "$target: ${spent}s of ${budget_s}s already spent; nothing to run"
+    exit 0
+fi
 start=$(date +%s)
 echo "== $(date -Is) $target: start, ${spent}s of ${budget_s}s spent" >>"$log"
 nice -n 19 "$bin" -artifact_prefix="artifacts/$target/" -rss_limit_mb=2048 -timeout=20 \
@@ -30,6 +34,8 @@ while kill -0 "$pid" 2>/dev/null; do
     # utime and stime are fields 14 and 15 (after the parenthesised command name).
     read -r utime stime < <(echo "${stat##*) }" | awk '{print $12, $13}')
     cpu=$(( (utime + stime) / ticks ))
+    # Written at every tick, so a campaign killed with its machine keeps the CPU time it had.
+    echo "$(( spent + cpu ))" >"logs/$target.cpu_s.tmp" && mv "logs/$target.cpu_s.tmp" "logs/$target.cpu_s"
     if (( spent + cpu >= budget_s )); then
         kill -INT "$pid"
     fi

@@ -23,6 +23,11 @@ Then one attempt with a full disk (every file limited to half the size of the re
 RLIMIT_FSIZE): it must stop with an error naming the failed write and leave no partial file; the resume after it
 must still end identical to the reference.
 
+Halfway through the kills, one resume runs on the interrupted run's folder made read-only (bind-mounted read-only
+over itself as root, write bits cleared otherwise): it must finish with nothing to write or stop with an error
+naming the folder, never panic, and change no file. The finetune soak reads its init from a read-only
+pre-training run throughout.
+
 Kill moments are uniform in [0.2 s, max(2 R / kills, min(R, 60 s))] after each attempt starts, R the reference's
 wall time, so that they land all along the run (startup, world generation, steps, checkpoint writes,
 evaluation, exports) and an attempt still gets past a stage that is only kept when it finishes. Prints one line per kill and a summary
@@ -30,6 +35,7 @@ line per command; writes `<work>/soak.json`; exits 1 on any difference or partia
 """
 
 import argparse
+import contextlib
 import json
 import os
 import random
@@ -97,6 +103,47 @@ def disk_full(xtask, args, work, name, threads, limit, folder):
     named = "File too large" in text and str(folder) in text
     return {"exit_code": rc, "error_names_the_failed_write": named and rc != 0,
             "last_lines": text.strip().splitlines()[-3:]}
+
+
+def tree_digest(folder: Path):
+    """Every file under `folder` with its bytes, for checking that an attempt changed nothing."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+class ReadOnly:
+    """`folder` made read-only for the `with` block: bind-mounted read-only over itself when this process is
+    root (root ignores file modes; needs CAP_SYS_ADMIN), its write bits cleared otherwise."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+
+    def __enter__(self):
+        if os.geteuid() == 0:
+            subprocess.run(["mount", "--bind", str(self.folder), str(self.folder)], check=True)
+            subprocess.run(["mount", "-o", "remount,bind,ro", str(self.folder)], check=True)
+        else:
+            subprocess.run(["chmod", "-R", "a-w", str(self.folder)], check=True)
+        return self
+
+    def __exit__(self, *exc):
+        if os.geteuid() == 0:
+            subprocess.run(["umount", str(self.folder)], check=True)
+        else:
+            subprocess.run(["chmod", "-R", "u+w", str(self.folder)], check=True)
+
+
+def read_only_attempt(xtask, args, work, name, threads, folder):
+    """Runs `args` on `folder` made read-only: it must either finish with nothing to write or stop with an error
+    that names a path of `folder` and says it is read-only, never panic, and leave every file as it was."""
+    out = work / f"{name}.read-only.log"
+    before = tree_digest(folder)
+    with ReadOnly(folder), open(out, "w") as log:
+        rc = start(xtask, args, log, threads).wait()
+    text = out.read_text()
+    refused = rc != 0 and str(folder) in text and ("Read-only file system" in text or "Permission denied" in text)
+    return {"exit_code": rc, "panicked": "panicked" in text, "unchanged": tree_digest(folder) == before,
+            "outcome": "finished" if rc == 0 else ("refused, naming the folder" if refused else "UNCLEAR ERROR"),
+            "last_lines": text.strip().splitlines()[-2:]}
 
 
 def run_to_end(xtask, args, log, threads):
@@ -210,68 +257,82 @@ def main():
         wanted.insert(0, "pretrain")
     report, failed = {}, False
     for name in wanted:
-        fresh, resume = table[name]
-        ref, got = work / f"{name}-ref", work / f"{name}-killed"
-        log = open(work / f"{name}.log", "w")
-        done = work / f"{name}-ref.wall_s"
-        if not done.is_file():
-            subprocess.run(["rm", "-rf", str(ref)], check=True)
-            ref_s = run_to_end(a.xtask, fresh(ref), log, a.threads)
-            done.write_text(f"{ref_s}\n")
-        ref_s = float(done.read_text())
-        subprocess.run(["rm", "-rf", str(got)], check=True)
-        kills, partial, finished_early = 0, [], 0
-        attempt = 0
-        t0 = time.monotonic()
-        while kills < a.kills:
-            args = fresh(got) if attempt == 0 or not got.exists() else resume(got)
-            attempt += 1
-            delay = rng.uniform(0.2, max(0.5, 2.0 * ref_s / a.kills, min(ref_s, 60.0)))
-            p = start(a.xtask, args, log, a.threads)
-            try:
-                p.wait(timeout=delay)
-                finished_early += 1
-                if p.returncode != 0:
-                    raise SystemExit(f"soak: {name} attempt {attempt} failed with {p.returncode}; see {log.name}")
-                # It finished before the kill: start over from an empty folder so that kills keep landing.
-                print(f"{name}: attempt {attempt} finished within {delay:.1f} s; starting over", flush=True)
-                subprocess.run(["rm", "-rf", str(got)], check=True)
-                attempt = 0
-                continue
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
-            kills += 1
-            bad = partial_files(got) if got.exists() else []
-            partial += bad
-            print(f"{name}: kill {kills} at {delay:.1f} s of attempt {attempt}" + (f": PARTIAL {bad}" if bad else ""),
-                  flush=True)
-        # The disk fills up: every file is limited to half the reference's largest, so a checkpoint (or the
-        # largest output) cannot be written; the run must stop with an error naming the failed write, leave no
-        # partial file, and resume once there is room.
-        largest = max(p.stat().st_size for p in ref.rglob("*") if p.is_file())
-        full = disk_full(a.xtask, resume(got) if got.exists() else fresh(got), work, name, a.threads, largest // 2, got)
-        full["partial_files"] = partial_files(got) if got.exists() else []
-        partial += full["partial_files"]
-        print(f"{name}: disk full: exit {full['exit_code']}, {full['last_lines'][-1:]}", flush=True)
-        args = resume(got) if got.exists() else fresh(got)
-        run_to_end(a.xtask, args, log, a.threads)
-        diffs = compare(ref, got)
-        report[name] = {
-            "kills": kills,
-            "attempts_finished_before_their_kill": finished_early,
-            "partial_files": partial,
-            "differences": diffs,
-            "reference_wall_s": round(ref_s, 1),
-            "soak_wall_s": round(time.monotonic() - t0, 1),
-        }
-        report[name]["disk_full"] = full
-        ok = not diffs and not partial and full["error_names_the_failed_write"]
-        failed |= not ok
-        print(f"{name}: {kills} kills, final state {'identical to' if ok else 'DIFFERS from'} the reference"
-              + ("" if ok else f": {diffs + partial}"), flush=True)
+        with ReadOnly(ref_pretrain) if name == "finetune" else contextlib.nullcontext():
+            failed |= soak_command(a, work, rng, name, table[name], report)
     (work / "soak.json").write_text(json.dumps(report, indent=2) + "\n")
     sys.exit(1 if failed else 0)
+
+
+def soak_command(a, work, rng, name, pair, report):
+    """One command's soak (the module docstring); returns whether it failed."""
+    fresh, resume = pair
+    ref, got = work / f"{name}-ref", work / f"{name}-killed"
+    log = open(work / f"{name}.log", "w")
+    done = work / f"{name}-ref.wall_s"
+    if not done.is_file():
+        subprocess.run(["rm", "-rf", str(ref)], check=True)
+        ref_s = run_to_end(a.xtask, fresh(ref), log, a.threads)
+        done.write_text(f"{ref_s}\n")
+    ref_s = float(done.read_text())
+    subprocess.run(["rm", "-rf", str(got)], check=True)
+    kills, partial, finished_early, read_only = 0, [], 0, None
+    attempt = 0
+    t0 = time.monotonic()
+    while kills < a.kills:
+        args = fresh(got) if attempt == 0 or not got.exists() else resume(got)
+        attempt += 1
+        delay = rng.uniform(0.2, max(0.5, 2.0 * ref_s / a.kills, min(ref_s, 60.0)))
+        p = start(a.xtask, args, log, a.threads)
+        try:
+            p.wait(timeout=delay)
+            finished_early += 1
+            if p.returncode != 0:
+                raise SystemExit(f"soak: {name} attempt {attempt} failed with {p.returncode}; see {log.name}")
+            # It finished before the kill: start over from an empty folder so that kills keep landing.
+            print(f"{name}: attempt {attempt} finished within {delay:.1f} s; starting over", flush=True)
+            subprocess.run(["rm", "-rf", str(got)], check=True)
+            attempt = 0
+            continue
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+        kills += 1
+        bad = partial_files(got) if got.exists() else []
+        partial += bad
+        print(f"{name}: kill {kills} at {delay:.1f} s of attempt {attempt}" + (f": PARTIAL {bad}" if bad else ""),
+              flush=True)
+        if kills == max(1, a.kills // 2) and got.exists():
+            # Halfway: the interrupted run's folder turns read-only (a full share, a remount) for one resume.
+            read_only = read_only_attempt(a.xtask, resume(got), work, name, a.threads, got)
+            print(f"{name}: read-only resume: {read_only['outcome']}, exit {read_only['exit_code']}, "
+                  f"{'unchanged' if read_only['unchanged'] else 'CHANGED'}", flush=True)
+    # The disk fills up: every file is limited to half the reference's largest, so a checkpoint (or the
+    # largest output) cannot be written; the run must stop with an error naming the failed write, leave no
+    # partial file, and resume once there is room.
+    largest = max(p.stat().st_size for p in ref.rglob("*") if p.is_file())
+    full = disk_full(a.xtask, resume(got) if got.exists() else fresh(got), work, name, a.threads, largest // 2, got)
+    full["partial_files"] = partial_files(got) if got.exists() else []
+    partial += full["partial_files"]
+    print(f"{name}: disk full: exit {full['exit_code']}, {full['last_lines'][-1:]}", flush=True)
+    args = resume(got) if got.exists() else fresh(got)
+    run_to_end(a.xtask, args, log, a.threads)
+    diffs = compare(ref, got)
+    report[name] = {
+        "kills": kills,
+        "attempts_finished_before_their_kill": finished_early,
+        "partial_files": partial,
+        "differences": diffs,
+        "reference_wall_s": round(ref_s, 1),
+        "soak_wall_s": round(time.monotonic() - t0, 1),
+    }
+    report[name]["disk_full"] = full
+    report[name]["read_only"] = read_only
+    ro_ok = read_only is None or (
+        read_only["unchanged"] and not read_only["panicked"] and read_only["outcome"] != "UNCLEAR ERROR")
+    ok = not diffs and not partial and full["error_names_the_failed_write"] and ro_ok
+    print(f"{name}: {kills} kills, final state {'identical to' if ok else 'DIFFERS from'} the reference"
+          + ("" if ok else f": {diffs + partial}"), flush=True)
+    return not ok
 
 
 if __name__ == "__main__":

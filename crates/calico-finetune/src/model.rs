@@ -35,7 +35,8 @@ impl std::fmt::Debug for Network {
 }
 
 /// What [`load_init`] put in place.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct InitReport {
     /// The pre-training run folder.
     pub run: PathBuf,
@@ -48,7 +49,8 @@ pub struct InitReport {
 }
 
 /// One encoder loaded from one checkpoint.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct LoadedPart {
     /// `encoders.lidar.` or `encoders.camera.`.
     pub prefix: String,

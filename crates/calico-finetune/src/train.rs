@@ -41,7 +41,7 @@ pub struct FinetuneSummary {
     pub keyframes: usize,
     /// The fraction's scene (nuScenes) or segment (Waymo) names.
     pub scenes: Vec<String>,
-    /// What the pre-trained init loaded (`None`: random init, or a resumed run).
+    /// What the pre-trained init loaded (`None`: random init); a resumed run reads it back from `init.json`.
     pub init: Option<InitReport>,
     /// Step the run started from (> 0 after a resume).
     pub start_step: u64,
@@ -104,7 +104,7 @@ pub fn run(
     for prefix in [crate::LIDAR_PREFIX, crate::CAMERA_PREFIX] {
         opt.set_lr_scale(prefix, cfg.train.encoder_lr_scale)?;
     }
-    let mut init = None;
+    let mut init = read_init_report(run_dir)?;
     let start = match phase.state() {
         PhaseState::Done => {
             LoadedCheckpoint::read(&phase.final_path(), &net.device)?.restore_model(&net.varmap)?;
@@ -123,7 +123,7 @@ pub fn run(
                         p.checkpoint.display()
                     ));
                 }
-                open.write_json("init.json", &report)?;
+                open.write_json(INIT_REPORT, &report)?;
                 init = Some(report);
             }
             0
@@ -264,6 +264,24 @@ fn recalibrate_bn(
         let batch = build_shard(data, cfg, steps.start + k as u64, shard.clone())?;
         net.forward(&batch.input, true)?;
         Ok(())
+    })
+}
+
+/// The file in which a fine-tune run records its pre-trained init, read back when the run resumes.
+const INIT_REPORT: &str = "init.json";
+
+/// The init report a run wrote when it started (`None` for a fresh run, or one from random init), so that a
+/// resumed run's summary says what the interrupted one loaded.
+fn read_init_report(run_dir: &Path) -> Result<Option<InitReport>> {
+    let path = run_dir.join(INIT_REPORT);
+    let bytes = match std::fs::read(&path) {
+        Ok(bytes) => bytes,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(calico_io::io_err("read", &path)(e).into()),
+    };
+    serde_json::from_slice(&bytes).map(Some).map_err(|e| Error::Run {
+        path: path.clone(),
+        reason: format!("the init report does not parse: {e}"),
     })
 }
 

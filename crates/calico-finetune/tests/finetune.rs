@@ -431,7 +431,28 @@ fn encoder_lr_scale_zero_keeps_the_pretrained_encoder_and_trains_the_rest() {
     cfg.train.encoder_lr_scale = 0.0;
     let dir = tmp.path().join("frozen");
     let skip = RunOptions::default();
-    calico_finetune::run(&cfg, &dir, &skip, calico_finetune::Evaluation::Skip, &mut Silent).unwrap();
+    let whole =
+        calico_finetune::run(&cfg, &dir, &skip, calico_finetune::Evaluation::Skip, &mut Silent).unwrap();
+    assert_eq!(whole.init.as_ref().map(|i| i.run.clone()), Some(run.clone()));
+    // A run stopped after its first step and resumed reports the init the interrupted run loaded.
+    let (resumed, stop) = (
+        tmp.path().join("resumed"),
+        RunOptions {
+            stop_at_step: Some(1),
+            ..skip.clone()
+        },
+    );
+    calico_finetune::run(
+        &cfg,
+        &resumed,
+        &stop,
+        calico_finetune::Evaluation::Skip,
+        &mut Silent,
+    )
+    .unwrap();
+    let again =
+        calico_finetune::resume(&resumed, &skip, calico_finetune::Evaluation::Skip, &mut Silent).unwrap();
+    assert_eq!(again.init, whole.init);
     let init = Network::new(&cfg).unwrap();
     load_init(&init, &cfg, &run).unwrap();
     let fin = LoadedCheckpoint::read(&dir.join("checkpoints/final.safetensors"), &Device::Cpu).unwrap();

@@ -11,10 +11,11 @@ pub enum Error {
     /// An argument or a combination of settings is out of range.
     #[error("invalid argument: {0}")]
     InvalidArgument(String),
-    /// A pooled region-id file is malformed or does not match its keyframe.
+    /// A pooled region-id file is malformed or does not match its keyframe, or the cache is reached through
+    /// or holds a symbolic link.
     #[error("region cache {path}: {reason}")]
     RegionCache {
-        /// The `.i32` file.
+        /// The `.i32` file, or the link.
         path: PathBuf,
         /// What is wrong.
         reason: String,

@@ -60,13 +60,28 @@ pub struct PoolCache {
 impl PoolCache {
     /// Opens (creating it if needed) the folder of `config` under `cache_root` and writes its `config.json`
     /// when absent.
+    ///
+    /// A cache is never reached through, nor holds, a symbolic link (a dataset that ships `calico_cache` as a
+    /// link must not make pooling write or read outside it): the cache folder, its config folder, their
+    /// entries and, in the default layout `<root>/calico_cache/pool`, `calico_cache` itself must be real
+    /// folders and files ([`Error::RegionCache`] names the link).
     pub fn open(cache_root: &Path, config: &PoolingConfig) -> Result<Self> {
         config.validate()?;
         let json = serde_json::to_string_pretty(config)
             .map_err(|e| Error::InvalidArgument(format!("pooling config does not serialise: {e}")))?;
         let hash = fnv1a64(format!("{CACHE_FORMAT}\n{json}").as_bytes());
         let dir = cache_root.join(format!("{hash:016x}"));
+        let default_parent = cache_root
+            .parent()
+            .filter(|p| cache_root.ends_with("pool") && p.ends_with("calico_cache"));
+        for folder in default_parent.into_iter().chain([cache_root, dir.as_path()]) {
+            refuse_symlink(folder)?;
+        }
         std::fs::create_dir_all(&dir).map_err(io_err("create folder", &dir))?;
+        let entries = std::fs::read_dir(&dir).map_err(io_err("list", &dir))?;
+        for entry in entries {
+            refuse_symlink(&entry.map_err(io_err("list", &dir))?.path())?;
+        }
         calico_io::remove_stale_temporaries(&dir, 0)?;
         let config_path = dir.join("config.json");
         if !config_path.exists() {
@@ -137,6 +152,19 @@ impl PoolCache {
         let bytes: Vec<u8> = ids.iter().flat_map(|r| r.to_le_bytes()).collect();
         calico_io::write_atomic(&path, &bytes)?;
         Ok(())
+    }
+}
+
+/// Refuses `path` when it is a symbolic link (a path that does not exist yet is fine).
+fn refuse_symlink(path: &Path) -> Result<()> {
+    match std::fs::symlink_metadata(path) {
+        Ok(meta) if meta.file_type().is_symlink() => Err(Error::RegionCache {
+            path: path.to_path_buf(),
+            reason: "is a symbolic link; a region cache is written only into real folders (give the link's \
+                     target as --cache, or remove the link)"
+                .to_string(),
+        }),
+        _ => Ok(()),
     }
 }
 
@@ -308,5 +336,38 @@ mod tests {
         let waymo = PoolCache::open(dir.path(), &default_pooling(DatasetKind::Waymo)).unwrap();
         assert_ne!(waymo.dir(), cache.dir());
         assert_eq!(default_pooling(DatasetKind::NuScenes), cfg);
+    }
+
+    #[test]
+    fn a_cache_reached_through_or_holding_a_symbolic_link_is_refused_naming_it() {
+        let (root, outside) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+        let cfg = PoolingConfig::nuscenes();
+        // A dataset that ships `calico_cache` as a link out of its root.
+        std::os::unix::fs::symlink(outside.path(), root.path().join("calico_cache")).unwrap();
+        let err = PoolCache::open(&root.path().join("calico_cache/pool"), &cfg).unwrap_err();
+        assert!(
+            matches!(&err, Error::RegionCache { path, .. } if path.ends_with("calico_cache")),
+            "{err}"
+        );
+        assert!(err.to_string().contains("symbolic link"), "{err}");
+        assert_eq!(
+            std::fs::read_dir(outside.path()).unwrap().count(),
+            0,
+            "nothing written outside"
+        );
+        // A link inside the cache folder (a region file pointing elsewhere).
+        let cache_root = root.path().join("cache");
+        let cache = PoolCache::open(&cache_root, &cfg).unwrap();
+        let secret = outside.path().join("secret");
+        std::fs::write(&secret, [0u8; 12]).unwrap();
+        std::os::unix::fs::symlink(&secret, cache.dir().join("abc.i32")).unwrap();
+        let err = PoolCache::open(&cache_root, &cfg).unwrap_err();
+        assert!(
+            matches!(&err, Error::RegionCache { path, .. } if path.ends_with("abc.i32")),
+            "{err}"
+        );
+        // The cache folder itself as a link.
+        std::os::unix::fs::symlink(&cache_root, root.path().join("linked")).unwrap();
+        assert!(PoolCache::open(&root.path().join("linked"), &cfg).is_err());
     }
 }
