@@ -39,6 +39,9 @@ pub struct Args {
     /// by the voxelisation as a real car's returns would be) or `after-keyframe` (after the keyframe's points).
     #[arg(long, default_value = "scan-order")]
     insertion: calico_robust::Insertion,
+    /// Device the model predicts on: cpu or cuda:N (needs the `cuda` feature) [default: the run's own].
+    #[arg(long, value_parser = crate::util::parse_device)]
+    device: Option<calico_train::DeviceSpec>,
 }
 
 /// Runs `cargo xtask attack`.
@@ -52,7 +55,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         insertion: args.insertion,
         ..AttackConfig::paper()
     };
-    let report = calico_robust::finetuned::attack_dir(&args.run, &args.budgets, &cfg)
+    let report = calico_robust::finetuned::attack_dir(&args.run, &args.budgets, &cfg, args.device)
         .with_context(|| format!("attacking {}", args.run.display()))?;
     println!("{}", calico_robust::attack_markdown(&report));
     println!("frames used: {}", report.frames_used.join(" "));

@@ -34,6 +34,9 @@ pub struct Args {
     /// Seed of the corruptions.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Device both models predict on: cpu or cuda:N (needs the `cuda` feature) [default: each run's own].
+    #[arg(long, value_parser = crate::util::parse_device)]
+    device: Option<calico_train::DeviceSpec>,
     /// Print the corruptions and their severity parameters, and exit.
     #[arg(long)]
     list: bool,
@@ -95,9 +98,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             c.name()
         );
     };
-    let (report, ce) =
-        calico_robust::finetuned::corrupt_dir(&run, reference.as_deref(), &cfg, args.frames, &progress)
-            .with_context(|| format!("corrupting {}", run.display()))?;
+    let (report, ce) = calico_robust::finetuned::corrupt_dir(
+        &run,
+        reference.as_deref(),
+        &cfg,
+        args.frames,
+        args.device,
+        &progress,
+    )
+    .with_context(|| format!("corrupting {}", run.display()))?;
     println!("\n{}", calico_robust::corrupt_markdown(&report, ce.as_ref()));
     for f in ["corrupt.md", "corrupt.png", "corrupt.json"] {
         println!("wrote {}", run.join(f).display());

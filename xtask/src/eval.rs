@@ -47,13 +47,17 @@ pub struct Args {
     /// (nuScenes detection, map segmentation, or Waymo AP/APH at LEVEL_1 and LEVEL_2).
     #[arg(long, conflicts_with_all = ["root", "version", "split", "results"])]
     pub run: Option<PathBuf>,
+    /// With `--run`: the device the model predicts on, cpu or cuda:N (needs the `cuda` feature) [default: the
+    /// run's own].
+    #[arg(long, requires = "run", value_parser = crate::util::parse_device)]
+    pub device: Option<calico_train::DeviceSpec>,
 }
 
 /// Runs `cargo xtask eval`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let t0 = Instant::now();
     if let Some(run) = &args.run {
-        let model = calico_finetune::FinetunedModel::load(run)
+        let model = calico_finetune::FinetunedModel::load_on(run, args.device)
             .with_context(|| format!("opening {}", run.display()))?;
         let outcome = model
             .evaluate_into(run)

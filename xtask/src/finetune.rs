@@ -78,6 +78,9 @@ pub struct Args {
     /// Seed.
     #[arg(long)]
     seed: Option<u64>,
+    /// Device: cpu or cuda:N (needs the `cuda` feature) [preset default: cpu].
+    #[arg(long, value_parser = crate::util::parse_device)]
+    device: Option<calico_train::DeviceSpec>,
     /// Dataset root (relative paths from the workspace root).
     #[arg(long)]
     root: Option<PathBuf>,
@@ -166,6 +169,9 @@ impl Args {
         }
         if let Some(s) = self.seed {
             cfg.seed = s;
+        }
+        if let Some(d) = self.device {
+            cfg.device = d;
         }
         if let Some(r) = &self.root {
             cfg.data.root = r.clone();
@@ -387,6 +393,9 @@ mod tests {
             (Task::Detection, 0.5, None)
         );
         assert!(flagged.model.heads.object.is_some() && flagged.model.heads.map.is_none());
+        assert_eq!(kept.device, calico_train::DeviceSpec::Cpu);
+        let gpu = resolve(&["--device", "cuda:2"], &file);
+        assert_eq!(gpu.device, calico_train::DeviceSpec::Cuda(2));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -61,7 +61,7 @@ pub struct Args {
     #[arg(long)]
     seed: Option<u64>,
     /// Device: cpu or cuda:N (needs the `cuda` feature).
-    #[arg(long, value_parser = parse_device)]
+    #[arg(long, value_parser = crate::util::parse_device)]
     device: Option<DeviceSpec>,
     /// Dataset root (relative paths are taken from the workspace root); `--root` is the same.
     #[arg(long, visible_alias = "root")]
@@ -101,10 +101,6 @@ fn parse_preset(s: &str) -> Result<Preset, String> {
 
 fn parse_method(s: &str) -> Result<Method, String> {
     s.parse().map_err(|e: calico_pretrain::Error| e.to_string())
-}
-
-fn parse_device(s: &str) -> Result<DeviceSpec, String> {
-    s.parse().map_err(|e: calico_train::Error| e.to_string())
 }
 
 impl Args {

@@ -65,6 +65,10 @@ pub struct Args {
     /// Extra overrides of every pre-training (`--set-pretrain loss.prc_tau=0.2`).
     #[arg(long = "set-pretrain", value_name = "KEY=VALUE")]
     set_pretrain: Vec<String>,
+    /// Device of every pre-training and fine-tune: cpu (default) or cuda:N (needs the `cuda` feature). It is
+    /// part of the table's recipe (a table folder holds the runs of one device).
+    #[arg(long, value_parser = crate::util::parse_device)]
+    device: Option<calico_train::DeviceSpec>,
     /// Print the resolved table config and exit.
     #[arg(long)]
     print_config: bool,
@@ -143,6 +147,10 @@ fn table_config(args: &Args) -> anyhow::Result<TableConfig> {
     }
     if let Some(p) = args.car_paint {
         cfg.world.car_paint = p.car_paint();
+    }
+    if let Some(d) = args.device {
+        cfg.pretrain_overrides.push(format!("device=\"{d}\""));
+        cfg.finetune_overrides.push(format!("device=\"{d}\""));
     }
     cfg.finetune_overrides.extend(args.set_finetune.iter().cloned());
     cfg.pretrain_overrides.extend(args.set_pretrain.iter().cloned());
@@ -267,5 +275,15 @@ mod tests {
         let dark = config(&["--car-paint", "by-colour"]).unwrap();
         assert_eq!(dark.world.car_paint, calico_sim::config::CarPaint::ByColour);
         assert!(!dark.shares_runs_with(&TableConfig::tiny()), "another world");
+        let gpu = config(&["--device", "cuda:1"]).unwrap();
+        let out = std::path::Path::new("/tables/t");
+        let pre = gpu.pretrain_config(calico_pretrain::Method::Calico, out).unwrap();
+        let cell = gpu
+            .finetune_config(out, Row::Calico, Task::Detection, 0.05, 0)
+            .unwrap();
+        let cuda1 = calico_train::DeviceSpec::Cuda(1);
+        assert_eq!((pre.device, cell.device), (cuda1, cuda1));
+        assert!(!gpu.shares_runs_with(&TableConfig::tiny()), "another device");
+        assert!(config(&["--device", "gpu"]).is_err());
     }
 }

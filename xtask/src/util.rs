@@ -13,6 +13,11 @@ pub fn parse_lidar(s: &str) -> Result<calico_models::lidar::LidarBackbone, Strin
     s.parse().map_err(|e: calico_models::Error| e.to_string())
 }
 
+/// Parses `--device cpu|cuda:N` (`cuda` is `cuda:0`); a CUDA device needs a build with the `cuda` feature.
+pub fn parse_device(s: &str) -> Result<calico_train::DeviceSpec, String> {
+    s.parse().map_err(|e: calico_train::Error| e.to_string())
+}
+
 /// Parses one subcommand's arguments from `argv` (its name first), as the command line would: the unit tests'
 /// way into the flag handling without the whole CLI.
 #[cfg(test)]

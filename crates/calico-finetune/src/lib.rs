@@ -66,7 +66,7 @@ mod train;
 mod waymo;
 
 pub use calico_models::model::{CAMERA_PREFIX, LIDAR_PREFIX};
-pub use calico_train::{Existing, Observer, Preset, RunConfig, RunOptions, Silent};
+pub use calico_train::{DeviceSpec, Existing, Observer, Preset, RunConfig, RunOptions, Silent};
 pub use config::{
     EvalConfig, FinetuneConfig, FinetuneDataConfig, TINY_DETECTION_HEAD, TINY_FUSER_INIT, Task, TrainConfig,
     WAYMO_Z_RANGE_M, head_num_classes, modality_name, parse_modality, set_detection_head, set_lidar_encoder,

@@ -10,7 +10,7 @@ use calico_eval::waymo::{WaymoEvalConfig, WaymoFrameKey, WaymoPrediction, WaymoR
 use calico_eval::{PredictedBox, Report, Results, SegmentationMetric, Submission};
 use calico_models::config::NUSCENES_CLASSES;
 use calico_models::heads::Detection;
-use calico_train::LoadedCheckpoint;
+use calico_train::{DeviceSpec, LoadedCheckpoint};
 use nalgebra::{UnitQuaternion, Vector3};
 use serde::Serialize;
 
@@ -63,9 +63,20 @@ pub const MAP_CLASS_NAMES: [&str; 6] = [
 ];
 
 impl FinetunedModel {
-    /// Opens a finished (or resumable: its last checkpoint) fine-tune run folder: its config.toml and weights.
+    /// Opens a finished (or resumable: its last checkpoint) fine-tune run folder: its config.toml and weights,
+    /// on the device the run trained on (its config's `device`).
     pub fn load(run_dir: &Path) -> Result<FinetunedModel> {
-        let cfg = FinetuneConfig::load(&run_dir.join("config.toml"))?;
+        Self::load_on(run_dir, None)
+    }
+
+    /// [`FinetunedModel::load`] on `device` when given instead of the run's own (checkpoints are
+    /// device-independent: a run trained on a GPU evaluates on the CPU and the other way round). The returned
+    /// model's [`FinetunedModel::config`] names the device it runs on.
+    pub fn load_on(run_dir: &Path, device: Option<DeviceSpec>) -> Result<FinetunedModel> {
+        let mut cfg = FinetuneConfig::load(&run_dir.join("config.toml"))?;
+        if let Some(device) = device {
+            cfg.device = device;
+        }
         let ckpts = run_dir.join("checkpoints");
         let checkpoint = ["final", "last"]
             .iter()

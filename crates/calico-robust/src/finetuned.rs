@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use calico_data::Sample;
 use calico_data::nuscenes::{NuScenes, NuScenesSplit, Split};
-use calico_finetune::FinetunedModel;
+use calico_finetune::{DeviceSpec, FinetunedModel};
 use calico_models::config::NUSCENES_CLASSES;
 use calico_models::heads::Detection;
 
@@ -57,13 +57,19 @@ fn model_err(name: &str) -> impl FnOnce(calico_finetune::Error) -> Error + '_ {
 }
 
 impl FinetunedDetector {
-    /// Opens a fine-tune run folder (named after the folder in reports).
+    /// Opens a fine-tune run folder (named after the folder in reports) on the device the run trained on.
     pub fn load(run_dir: &Path) -> Result<Self> {
+        Self::load_on(run_dir, None)
+    }
+
+    /// [`FinetunedDetector::load`] on `device` when given instead of the run's own
+    /// ([`FinetunedModel::load_on`]).
+    pub fn load_on(run_dir: &Path, device: Option<DeviceSpec>) -> Result<Self> {
         let name = run_dir
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_else(|| run_dir.display().to_string());
-        let model = FinetunedModel::load(run_dir).map_err(model_err(&name))?;
+        let model = FinetunedModel::load_on(run_dir, device).map_err(model_err(&name))?;
         if model.config().model.heads.object.is_none() {
             return Err(Error::Model {
                 model: name,
@@ -168,9 +174,15 @@ impl Detector for FinetunedDetector {
 }
 
 /// Runs the attack on the run in `run_dir` (traces from its training split, frames from its evaluation split)
-/// and writes `attack.json`, `attack.md` and `attack.png` there.
-pub fn attack_dir(run_dir: &Path, budgets: &[usize], cfg: &AttackConfig) -> Result<AttackReport> {
-    let det = FinetunedDetector::load(run_dir)?;
+/// and writes `attack.json`, `attack.md` and `attack.png` there. The model runs on `device` when given, else
+/// on the run's own.
+pub fn attack_dir(
+    run_dir: &Path,
+    budgets: &[usize],
+    cfg: &AttackConfig,
+    device: Option<DeviceSpec>,
+) -> Result<AttackReport> {
+    let det = FinetunedDetector::load_on(run_dir, device)?;
     let library = det.training_traces(cfg.min_trace_points)?;
     let samples = det.eval_samples()?;
     let report = attack_run(&det, &samples, &library, budgets, cfg)?;
@@ -193,15 +205,18 @@ pub fn write_attack(dir: &Path, report: &AttackReport) -> Result<()> {
 /// The corruption sweep of the run in `run_dir` on its evaluation split (the first `frames` samples when
 /// given), with the corruption errors against `reference` (the Rand. Init. run) when given. The reference's
 /// own `corrupt.json` is reused when it matches (same frames and config, newer than its checkpoint); otherwise
-/// its sweep is computed and kept in this run's `corrupt_reference.json` (the reference folder is not written). Writes `corrupt.json`, `corrupt.md` and `corrupt.png`.
+/// its sweep is computed and kept in this run's `corrupt_reference.json` (the reference folder is not written). Both
+/// models run on `device` when given, else each on its run's own. Writes `corrupt.json`, `corrupt.md` and
+/// `corrupt.png`.
 pub fn corrupt_dir(
     run_dir: &Path,
     reference: Option<&Path>,
     cfg: &CorruptConfig,
     frames: Option<usize>,
+    device: Option<DeviceSpec>,
     progress: &dyn Fn(&str, Corruption, u8, f64),
 ) -> Result<(CorruptionReport, Option<CeTable>)> {
-    let det = FinetunedDetector::load(run_dir)?;
+    let det = FinetunedDetector::load_on(run_dir, device)?;
     let mut samples = det.eval_samples()?;
     if let Some(n) = frames {
         samples.truncate(n.max(1));
@@ -212,7 +227,7 @@ pub fn corrupt_dir(
     let ce = match reference {
         None => None,
         Some(ref_dir) => {
-            let rdet = FinetunedDetector::load(ref_dir)?;
+            let rdet = FinetunedDetector::load_on(ref_dir, device)?;
             let ckpt = rdet.model().checkpoint();
             let cached = cached_sweep(&ref_dir.join(CORRUPT_JSON), ckpt, &samples, cfg)
                 .or_else(|| cached_sweep(&run_dir.join(REFERENCE_JSON), ckpt, &samples, cfg));

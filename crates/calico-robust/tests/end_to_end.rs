@@ -4,7 +4,7 @@
 use calico_train::RunConfig as _;
 use std::path::Path;
 
-use calico_finetune::{FinetuneConfig, RunOptions, Silent};
+use calico_finetune::{DeviceSpec, FinetuneConfig, RunOptions, Silent};
 use calico_robust::Detector;
 use calico_robust::finetuned::{FinetunedDetector, attack_dir, corrupt_dir};
 use calico_robust::spoof::AttackConfig;
@@ -50,7 +50,7 @@ fn harness_runs_on_a_tiny_fine_tuned_model() {
     finetune(&root, &run, 2);
     finetune(&root, &reference, 1);
 
-    let attack = attack_dir(&run, &[60, 200], &AttackConfig::paper()).unwrap();
+    let attack = attack_dir(&run, &[60, 200], &AttackConfig::paper(), None).unwrap();
     assert_eq!(attack.budgets.len(), 2);
     assert!(attack.library_traces > 0);
     assert_eq!(
@@ -71,6 +71,18 @@ fn harness_runs_on_a_tiny_fine_tuned_model() {
     }
     // Kept points agree with pillarize: as many as the pillars hold in total.
     let det = FinetunedDetector::load(&run).unwrap();
+    // Another device than the run's: the CPU given explicitly predicts the same boxes; a CUDA device without the
+    // `cuda` feature is a clear error, not a fallback.
+    let on_cpu = FinetunedDetector::load_on(&run, Some(DeviceSpec::Cpu)).unwrap();
+    let first = &det.eval_samples().unwrap()[..1];
+    assert_eq!(
+        format!("{:?}", on_cpu.predict(first).unwrap()),
+        format!("{:?}", det.predict(first).unwrap())
+    );
+    if !cfg!(feature = "cuda") {
+        let err = FinetunedDetector::load_on(&run, Some(DeviceSpec::Cuda(0))).unwrap_err();
+        assert!(err.to_string().contains("`cuda` feature"), "{err}");
+    }
     let s0 = &det.eval_samples().unwrap()[0];
     let kept = det.kept_points(s0).unwrap().unwrap();
     let rows: Vec<[f32; 5]> = s0
@@ -90,7 +102,7 @@ fn harness_runs_on_a_tiny_fine_tuned_model() {
     let mut cfg = CorruptConfig::full();
     cfg.corruptions = vec![Corruption::BeamDropping, Corruption::Darkness];
     cfg.severities = vec![1, 5];
-    let (sweep, ce) = corrupt_dir(&run, Some(&reference), &cfg, None, &|_, _, _, _| {}).unwrap();
+    let (sweep, ce) = corrupt_dir(&run, Some(&reference), &cfg, None, None, &|_, _, _, _| {}).unwrap();
     assert_eq!(
         sweep.not_applicable,
         [Corruption::Darkness],
