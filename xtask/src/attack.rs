@@ -39,7 +39,8 @@ pub struct Args {
     /// by the voxelisation as a real car's returns would be) or `after-keyframe` (after the keyframe's points).
     #[arg(long, default_value = "scan-order")]
     insertion: calico_robust::Insertion,
-    /// Device the model predicts on: cpu or cuda:N (needs the `cuda` feature) [default: the run's own].
+    /// Device the model predicts on: cpu, cuda:N or cuda (the local rank's GPU; needs the `cuda` feature)
+    /// [default: the run's own].
     #[arg(long, value_parser = crate::util::parse_device)]
     device: Option<calico_train::DeviceSpec>,
 }

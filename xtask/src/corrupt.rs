@@ -34,7 +34,8 @@ pub struct Args {
     /// Seed of the corruptions.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Device both models predict on: cpu or cuda:N (needs the `cuda` feature) [default: each run's own].
+    /// Device both models predict on: cpu, cuda:N or cuda (the local rank's GPU; needs the `cuda` feature)
+    /// [default: each run's own].
     #[arg(long, value_parser = crate::util::parse_device)]
     device: Option<calico_train::DeviceSpec>,
     /// Print the corruptions and their severity parameters, and exit.

@@ -47,8 +47,8 @@ pub struct Args {
     /// (nuScenes detection, map segmentation, or Waymo AP/APH at LEVEL_1 and LEVEL_2).
     #[arg(long, conflicts_with_all = ["root", "version", "split", "results"])]
     pub run: Option<PathBuf>,
-    /// With `--run`: the device the model predicts on, cpu or cuda:N (needs the `cuda` feature) [default: the
-    /// run's own].
+    /// With `--run`: the device the model predicts on, cpu, cuda:N or cuda (the local rank's GPU; needs the
+    /// `cuda` feature) [default: the run's own].
     #[arg(long, requires = "run", value_parser = crate::util::parse_device)]
     pub device: Option<calico_train::DeviceSpec>,
 }

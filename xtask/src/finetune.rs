@@ -78,7 +78,7 @@ pub struct Args {
     /// Seed.
     #[arg(long)]
     seed: Option<u64>,
-    /// Device: cpu or cuda:N (needs the `cuda` feature) [preset default: cpu].
+    /// Device: cpu, cuda:N or cuda (the local rank's GPU; needs the `cuda` feature) [preset default: cpu].
     #[arg(long, value_parser = crate::util::parse_device)]
     device: Option<calico_train::DeviceSpec>,
     /// Dataset root (relative paths from the workspace root).

@@ -60,7 +60,7 @@ pub struct Args {
     /// Master seed.
     #[arg(long)]
     seed: Option<u64>,
-    /// Device: cpu or cuda:N (needs the `cuda` feature).
+    /// Device: cpu, cuda:N, or cuda (the local rank's GPU under mpirun/srun); CUDA needs the `cuda` feature.
     #[arg(long, value_parser = crate::util::parse_device)]
     device: Option<DeviceSpec>,
     /// Dataset root (relative paths are taken from the workspace root); `--root` is the same.

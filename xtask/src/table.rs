@@ -65,7 +65,7 @@ pub struct Args {
     /// Extra overrides of every pre-training (`--set-pretrain loss.prc_tau=0.2`).
     #[arg(long = "set-pretrain", value_name = "KEY=VALUE")]
     set_pretrain: Vec<String>,
-    /// Device of every pre-training and fine-tune: cpu (default) or cuda:N (needs the `cuda` feature). It is
+    /// Device of every pre-training and fine-tune: cpu (default), cuda:N or cuda (needs the `cuda` feature). It is
     /// part of the table's recipe (a table folder holds the runs of one device).
     #[arg(long, value_parser = crate::util::parse_device)]
     device: Option<calico_train::DeviceSpec>,

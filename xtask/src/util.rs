@@ -13,7 +13,8 @@ pub fn parse_lidar(s: &str) -> Result<calico_models::lidar::LidarBackbone, Strin
     s.parse().map_err(|e: calico_models::Error| e.to_string())
 }
 
-/// Parses `--device cpu|cuda:N` (`cuda` is `cuda:0`); a CUDA device needs a build with the `cuda` feature.
+/// Parses `--device cpu|cuda:N|cuda` (`cuda`: the GPU of the process's local rank); a CUDA device needs a build
+/// with the `cuda` feature.
 pub fn parse_device(s: &str) -> Result<calico_train::DeviceSpec, String> {
     s.parse().map_err(|e: calico_train::Error| e.to_string())
 }

@@ -11,6 +11,7 @@
 //! - [`Group`]: the group a run trains in (cheap to clone; [`Group::single`] by default): [`Group::shard`] is
 //!   the rank's slice of a global batch, [`Group::is_writer`] says whether this rank writes the run folder
 //!   (rank 0 only), [`Group::broadcast_f32`] / [`Group::all_reduce_f64`] the typed helpers.
+//! - [`Launch`]: world size, rank and local rank as the launcher's environment gives them ([`Launch::detect`]).
 //! - [`sync`]: the group that batch normalisation synchronises over on this thread ([`sync::install`]) and
 //!   [`sync::all_reduce`], an all-reduce of a tensor whose backward all-reduces the gradient.
 //!
@@ -36,6 +37,7 @@
 #![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
 
 mod error;
+mod launch;
 pub mod sync;
 #[cfg(any(test, feature = "testing"))]
 pub mod testing;
@@ -46,6 +48,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
 pub use error::{Error, Result};
+pub use launch::Launch;
 
 /// What every backend provides. Every rank of a group must call the same collectives in the same order
 /// with buffers of the same length; a backend may report a mismatch as an error or abort.

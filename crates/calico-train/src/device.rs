@@ -6,7 +6,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 
-/// The compute device: `cpu` or `cuda:N` (the latter needs the crate's `cuda` feature).
+/// The compute device: `cpu`, `cuda:N`, or `cuda`, the GPU of this process's local rank (the CUDA ones need the
+/// crate's `cuda` feature).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(try_from = "String", into = "String")]
 pub enum DeviceSpec {
@@ -14,6 +15,11 @@ pub enum DeviceSpec {
     Cpu,
     /// CUDA device `ordinal`.
     Cuda(usize),
+    /// `cuda`: the CUDA device of this process's local rank, as the launcher's environment gives it
+    /// ([`calico_dist::Launch`]: `cuda:<local_rank>` under `mpirun` or `srun`, `cuda:0` alone). It is resolved
+    /// when the device is made, so a run's stored config names no one rank's GPU and a resume on another
+    /// layout of ranks per machine picks its own.
+    CudaLocalRank,
 }
 
 impl FromStr for DeviceSpec {
@@ -22,13 +28,13 @@ impl FromStr for DeviceSpec {
         if s == "cpu" {
             return Ok(DeviceSpec::Cpu);
         }
-        let n = s
-            .strip_prefix("cuda:")
-            .or(if s == "cuda" { Some("0") } else { None });
-        match n.map(str::parse::<usize>) {
+        if s == "cuda" {
+            return Ok(DeviceSpec::CudaLocalRank);
+        }
+        match s.strip_prefix("cuda:").map(str::parse::<usize>) {
             Some(Ok(n)) => Ok(DeviceSpec::Cuda(n)),
             _ => Err(Error::InvalidArgument(format!(
-                "unknown device `{s}` (expected cpu or cuda:N)"
+                "unknown device `{s}` (expected cpu, cuda:N, or cuda for the local rank's GPU)"
             ))),
         }
     }
@@ -52,19 +58,67 @@ impl std::fmt::Display for DeviceSpec {
         match self {
             DeviceSpec::Cpu => write!(f, "cpu"),
             DeviceSpec::Cuda(n) => write!(f, "cuda:{n}"),
+            DeviceSpec::CudaLocalRank => write!(f, "cuda"),
         }
     }
 }
 
 impl DeviceSpec {
-    /// The candle device; `cuda:N` fails with a clear message unless built with the `cuda` feature.
-    pub fn device(self) -> Result<candle_core::Device> {
+    /// The device this spec names for a process of local rank `local_rank`: [`DeviceSpec::CudaLocalRank`]
+    /// becomes `cuda:<local_rank>`, the others stay.
+    pub fn for_local_rank(self, local_rank: usize) -> DeviceSpec {
         match self {
-            DeviceSpec::Cpu => Ok(candle_core::Device::Cpu),
-            DeviceSpec::Cuda(n) if cfg!(feature = "cuda") => Ok(candle_core::Device::new_cuda(n)?),
-            DeviceSpec::Cuda(n) => Err(Error::InvalidArgument(format!(
-                "device cuda:{n} needs a build with the `cuda` feature (cargo run -p xtask --features cuda -- pretrain ...)"
-            ))),
+            DeviceSpec::CudaLocalRank => DeviceSpec::Cuda(local_rank),
+            other => other,
+        }
+    }
+
+    /// The candle device (`cuda` resolved with this process's launch, as [`DeviceSpec::for_local_rank`] does);
+    /// a CUDA device fails with a clear message unless built with the `cuda` feature.
+    pub fn device(self) -> Result<candle_core::Device> {
+        let ordinal = match self {
+            DeviceSpec::Cpu => return Ok(candle_core::Device::Cpu),
+            DeviceSpec::Cuda(n) => n,
+            DeviceSpec::CudaLocalRank => calico_dist::Launch::detect().local_rank,
+        };
+        if cfg!(feature = "cuda") {
+            Ok(candle_core::Device::new_cuda(ordinal)?)
+        } else {
+            Err(Error::InvalidArgument(format!(
+                "device {self} (cuda:{ordinal}) needs a build with the `cuda` feature (cargo run -p xtask --features \
+                 cuda -- pretrain ...)"
+            )))
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn devices_parse_print_and_resolve_the_local_rank() {
+        for (text, spec) in [
+            ("cpu", DeviceSpec::Cpu),
+            ("cuda:3", DeviceSpec::Cuda(3)),
+            ("cuda", DeviceSpec::CudaLocalRank),
+        ] {
+            assert_eq!(text.parse::<DeviceSpec>().unwrap(), spec);
+            assert_eq!(spec.to_string(), text);
+        }
+        for bad in ["gpu", "cuda:", "cuda:-1", "cuda:x", "CPU"] {
+            let err = bad.parse::<DeviceSpec>().unwrap_err().to_string();
+            assert!(err.contains(&format!("`{bad}`")), "{err}");
+        }
+        assert_eq!(DeviceSpec::CudaLocalRank.for_local_rank(2), DeviceSpec::Cuda(2));
+        assert_eq!(DeviceSpec::Cuda(1).for_local_rank(2), DeviceSpec::Cuda(1));
+        assert_eq!(DeviceSpec::Cpu.for_local_rank(2), DeviceSpec::Cpu);
+        if !cfg!(feature = "cuda") {
+            let err = DeviceSpec::CudaLocalRank.device().unwrap_err().to_string();
+            assert!(
+                err.contains("device cuda (cuda:0) needs a build with the `cuda` feature"),
+                "{err}"
+            );
         }
     }
 }
