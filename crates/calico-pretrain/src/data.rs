@@ -125,6 +125,20 @@ impl PretrainData {
         self.cache.ensure(&self.dataset, &self.samples)
     }
 
+    /// Pools the keyframes of rank `rank`'s share among `world` ranks that are missing from the cache: keyframes
+    /// `rank`, `rank + world`, `rank + 2 world`, ... (shares differ by at most one keyframe, and each spans the
+    /// scenes). Ranks pooling their shares at once fill one shared cache, whose region files are written
+    /// atomically. A `rank` outside `0..world` is refused.
+    pub fn ensure_regions_share(&self, rank: usize, world: usize) -> Result<PoolReport> {
+        if rank >= world {
+            return Err(Error::InvalidArgument(format!(
+                "pooling share of rank {rank} among {world} ranks"
+            )));
+        }
+        let share: Vec<usize> = self.samples.iter().skip(rank).step_by(world).copied().collect();
+        self.cache.ensure(&self.dataset, &share)
+    }
+
     /// Loads keyframe `index` (0-based among the run's keyframes); [`RegionIds::Pooled`] reads the pooled ids
     /// (computing them if absent), [`RegionIds::SemanticLess`] gives every point -1.
     pub fn keyframe(&self, index: usize, regions: RegionIds, images: CameraImages) -> Result<Keyframe> {

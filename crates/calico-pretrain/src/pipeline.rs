@@ -61,16 +61,17 @@ pub fn run(
             data.len(),
             data.cache().dir().display()
         ));
-        // Rank 0 pools (into the shared cache, atomically); the others wait, then find every keyframe cached.
-        let first = match group.is_writer() {
-            true => Some(data.ensure_regions()),
-            false => None,
-        };
+        // Every rank pools its share into the shared cache (region files are written atomically); the barrier
+        // waits for all shares, so that every keyframe is cached before any stage reads it, and the counts are
+        // summed over the ranks.
+        let mine = data.ensure_regions_share(group.rank(), group.world_size());
         group.barrier().map_err(calico_train::Error::from)?;
-        let PoolReport { cached, computed } = match first {
-            Some(report) => report?,
-            None => data.ensure_regions()?,
-        };
+        let PoolReport { cached, computed } = mine?;
+        let mut counts = [computed as f64, cached as f64];
+        group
+            .all_reduce_f64(&mut counts)
+            .map_err(calico_train::Error::from)?;
+        let (computed, cached) = (counts[0] as usize, counts[1] as usize);
         pool_s = t.elapsed().as_secs_f64();
         observer.message(&format!(
             "pooled {computed} keyframes, {cached} were cached ({pool_s:.1} s)"

@@ -71,6 +71,42 @@ fn config(method: Method) -> PretrainConfig {
     }
 }
 
+/// Under a launcher every rank pools its share of the keyframes (r, r + W, ...) into the shared cache: the two
+/// shares of two ranks fill it with no keyframe pooled twice, and with the region files of pooling everything in
+/// one process.
+#[test]
+fn ranks_pool_their_shares_into_one_cache() {
+    let t = tempfile::tempdir().unwrap();
+    let mut cfg = small(dataset());
+    cfg.data.pool_cache = Some(t.path().join("shared"));
+    let data = PretrainData::open(&cfg).unwrap();
+    let n = data.len();
+    let first = data.ensure_regions_share(0, 2).unwrap();
+    assert_eq!((first.computed, first.cached), (n.div_ceil(2), 0));
+    let second = data.ensure_regions_share(1, 2).unwrap();
+    assert_eq!((second.computed, second.cached), (n / 2, 0));
+    let all = data.ensure_regions().unwrap();
+    assert_eq!((all.computed, all.cached), (0, n));
+    assert!(data.ensure_regions_share(2, 2).is_err());
+    cfg.data.pool_cache = None;
+    let one_process = PretrainData::open(&cfg).unwrap();
+    let (a, b) = (data.cache().dir(), one_process.cache().dir());
+    let region_files = |d: &Path| -> Vec<PathBuf> {
+        let mut f = files_under(d).unwrap();
+        f.retain(|p| p.extension().is_some_and(|e| e == "i32"));
+        f
+    };
+    assert_eq!(region_files(a).len(), n);
+    assert_eq!(region_files(a), region_files(b));
+    for f in region_files(a) {
+        assert_eq!(
+            std::fs::read(a.join(&f)).unwrap(),
+            std::fs::read(b.join(&f)).unwrap(),
+            "{f:?}"
+        );
+    }
+}
+
 fn run_dir(name: &str) -> (tempfile::TempDir, PathBuf) {
     let t = tempfile::tempdir().unwrap();
     let p = t.path().join(name);
