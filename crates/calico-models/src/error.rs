@@ -58,6 +58,50 @@ pub enum Error {
         /// The underlying I/O error.
         source: std::io::Error,
     },
+    /// A backbone weights file (`camera.backbone_init`) does not read as safetensors.
+    #[error("backbone weights {path}: {reason}")]
+    BackboneFile {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What the safetensors reader said.
+        reason: String,
+    },
+    /// A backbone weights file has no known layout, or one that does not fit the configured backbone.
+    #[error("backbone weights {path}: {reason}")]
+    BackboneSource {
+        /// The file.
+        path: std::path::PathBuf,
+        /// Which keys or which layout.
+        reason: String,
+    },
+    /// Tensors of a backbone weights file do not have the shapes of the variables they map to.
+    #[error("backbone weights {path}: shapes differ (file vs model): {}", crate::camera::import::mismatch_list(.mismatches))]
+    BackboneShapes {
+        /// The file.
+        path: std::path::PathBuf,
+        /// Every mismatch.
+        mismatches: Vec<crate::camera::ShapeMismatch>,
+    },
+    /// A backbone weights file has keys calico has no variable for, or lacks variables calico has, and
+    /// `unmatched = "refuse"`.
+    #[error(
+        "backbone weights {path} ({layout:?} layout): {} unexpected keys [{}], {} missing variables [{}] \
+         (set camera.backbone_init.unmatched = \"ignore\" to load the rest)",
+        .unexpected.len(),
+        crate::camera::import::name_list(.unexpected),
+        .missing.len(),
+        crate::camera::import::name_list(.missing)
+    )]
+    BackboneUnmatched {
+        /// The file.
+        path: std::path::PathBuf,
+        /// Its detected layout.
+        layout: crate::camera::WeightSource,
+        /// Source keys without a calico variable.
+        unexpected: Vec<String>,
+        /// Calico variables (under the backbone prefix) without a source key.
+        missing: Vec<String>,
+    },
 }
 
 impl Error {

@@ -40,3 +40,16 @@ pub const SPCONV: PythonEnv = PythonEnv::new(
         "spconv==2.3.8",
     ],
 );
+
+/// torch 2.16.0 with the torchvision (0.29.2) built for it, timm 1.0.32, safetensors and numpy (calico-models'
+/// backbone parity test: torchvision ResNet-18/50 and Swin-T, timm Swin-T).
+pub const TORCHVISION: PythonEnv = PythonEnv::new(
+    "torchvision",
+    &[
+        "torch==2.16.0",
+        "torchvision==0.29.2",
+        "timm==1.0.32",
+        "safetensors==0.8.0",
+        "numpy==2.4.6",
+    ],
+);

@@ -16,7 +16,7 @@
 //! - [`fuzz`]: [`fuzz::replay_regressions`], which runs the inputs the fuzzer found (`fuzz/regressions/`)
 //!   through a target's entry point, and [`fuzz::damaged_copies`] of genuine inputs.
 //! - [`envs`]: the environments the tests share ([`envs::NUSCENES_DEVKIT`], [`envs::WAYMO_PROTOS`],
-//!   [`envs::WAYMO_METRICS`], [`envs::SPCONV`]).
+//!   [`envs::WAYMO_METRICS`], [`envs::SPCONV`], [`envs::TORCHVISION`]).
 //!
 //! A key design decision: an environment is reused only while its manifest (the list of what it installs) is
 //! the one in the marker file it wrote when it was finished, so changing a pin re-runs the setup instead of

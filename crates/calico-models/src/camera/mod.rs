@@ -7,6 +7,7 @@
 
 mod bev_pool;
 mod geometry;
+pub mod import;
 mod lift_pool;
 mod lss;
 mod lss_fpn;
@@ -15,6 +16,9 @@ mod swin;
 
 pub use bev_pool::{Frustum, FrustumIndices, PoolGrid, bev_pool, frustum_indices};
 pub use geometry::{CameraGeometry, CameraView, SampleGeometry};
+pub use import::{
+    BackboneInit, ImportReport, ShapeMismatch, Unmatched, WeightSource, import_backbone, import_tensors,
+};
 pub use lss::{LssConfig, LssTransform};
 pub use lss_fpn::{GeneralizedLssFpn, LssFpnConfig};
 pub use resnet::{ResNet, ResNetBlock, ResNetConfig};
@@ -63,6 +67,10 @@ pub struct CameraEncoderConfig {
     pub neck: LssFpnConfig,
     /// View transform.
     pub vtransform: LssConfig,
+    /// The state dict the backbone starts from (torchvision ResNet / Swin-T, timm Swin-T; [`import`]);
+    /// `None`: the seeded random init.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub backbone_init: Option<BackboneInit>,
 }
 
 impl CameraEncoderConfig {
@@ -73,6 +81,7 @@ impl CameraEncoderConfig {
             backbone: ImageBackbone::Swin(SwinConfig::swin_t()),
             neck: LssFpnConfig::nuscenes(),
             vtransform: LssConfig::nuscenes(),
+            backbone_init: None,
         }
     }
 
@@ -83,6 +92,16 @@ impl CameraEncoderConfig {
             backbone: ImageBackbone::ResNet(ResNetConfig::tiny()),
             neck: LssFpnConfig::tiny(),
             vtransform: LssConfig::tiny(),
+            backbone_init: None,
+        }
+    }
+
+    /// The same config without its [`CameraEncoderConfig::backbone_init`]: the architecture, which a
+    /// fine-tune compares with its pre-training's (where the weights started from does not matter there).
+    pub fn architecture(&self) -> Self {
+        Self {
+            backbone_init: None,
+            ..self.clone()
         }
     }
 
@@ -152,6 +171,20 @@ impl CameraEncoder {
     /// The configuration.
     pub fn config(&self) -> &CameraEncoderConfig {
         &self.cfg
+    }
+
+    /// Loads [`CameraEncoderConfig::backbone_init`] (if set) into the backbone variables of `varmap`, which the
+    /// encoder was built on under `prefix` (`encoders.camera`); `None` when the config has no init.
+    pub fn load_backbone_init(
+        &self,
+        varmap: &candle_nn::VarMap,
+        prefix: &str,
+    ) -> Result<Option<ImportReport>> {
+        let Some(init) = &self.cfg.backbone_init else {
+            return Ok(None);
+        };
+        let prefix = format!("{}.backbone", prefix.trim_end_matches('.'));
+        import_backbone(varmap, &prefix, &self.cfg.backbone, init).map(Some)
     }
 
     /// The view transform (frustum, depth net, pooling).
