@@ -75,6 +75,7 @@ pub struct BackboneInit {
 #[serde(rename_all = "snake_case")]
 pub enum WeightSource {
     /// torchvision `resnet18` / `resnet50` (`conv1`, `layer1.0.conv1`, `fc`).
+    #[serde(rename = "torchvision_resnet")]
     TorchvisionResNet,
     /// torchvision `swin_t` (`features.*`, `head`).
     TorchvisionSwin,
@@ -242,14 +243,17 @@ fn swin_tail(key: &str, last_stage: usize) -> Mapped {
     Mapped::Unknown
 }
 
+/// `"3.rest"` -> `(3, "rest")`.
+fn indexed(s: &str) -> Option<(usize, &str)> {
+    let (idx, rest) = s.split_once('.')?;
+    Some((idx.parse().ok()?, rest))
+}
+
 fn torchvision_swin(key: &str, last_stage: usize) -> Mapped {
     let Some(rest) = key.strip_prefix("features.") else {
         return swin_tail(key, last_stage);
     };
-    let Some((idx, rest)) = rest.split_once('.') else {
-        return Mapped::Unknown;
-    };
-    let Ok(k) = idx.parse::<usize>() else {
+    let Some((k, rest)) = indexed(rest) else {
         return Mapped::Unknown;
     };
     match k {
@@ -276,10 +280,7 @@ fn timm_swin(key: &str, last_stage: usize, merge_at_start: bool) -> Mapped {
     let Some(rest) = key.strip_prefix("layers.") else {
         return swin_tail(key, last_stage);
     };
-    let Some((idx, rest)) = rest.split_once('.') else {
-        return Mapped::Unknown;
-    };
-    let Ok(i) = idx.parse::<usize>() else {
+    let Some((i, rest)) = indexed(rest) else {
         return Mapped::Unknown;
     };
     if let Some(rest) = rest.strip_prefix("blocks.") {

@@ -6,7 +6,8 @@ For every case it builds the reference model with seeded random weights (BatchNo
 from a few training batches, then perturbed, so that eval mode differs from train mode; LayerNorm affines,
 biases and relative-position tables perturbed so that none is at its trivial init), saves its state dict as
 `<case>.safetensors` and the seeded images and the multi-scale features calico's backbone returns as
-`<case>.io.safetensors` (`images`, `eval.<i>`, and for the ResNets `train.<i>`: batch statistics), NCHW.
+`<case>.io.safetensors` (`images`, `eval.<i>`, and for the ResNets `train.<i>`: batch statistics), NCHW,
+computed in float64 (stored as float32).
 
 - ResNet (`resnet18`, `resnet50`, 2 x 3 x 224 x 224): the outputs of layer2..layer4 (calico's
   `out_indices = [1, 2, 3]`).
@@ -100,14 +101,18 @@ def save_case(out: Path, name: str, model, images, features, bn: bool) -> None:
     state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
     save_file(state, str(out / f"{name}.safetensors"))
     io = {"images": images.contiguous()}
+    # The reference runs in float64 on the float32 weights and images (exactly representable), so the
+    # comparison measures calico's float32 error alone, not the sum of two float32 errors.
+    model = model.double()
+    x = images.double()
     model.eval()
     with torch.no_grad():
-        for i, f in enumerate(features(model, images)):
-            io[f"eval.{i}"] = f.contiguous()
+        for i, f in enumerate(features(model, x)):
+            io[f"eval.{i}"] = f.float().contiguous()
         if bn:
             model.train()
-            for i, f in enumerate(features(model, images)):
-                io[f"train.{i}"] = f.contiguous()
+            for i, f in enumerate(features(model, x)):
+                io[f"train.{i}"] = f.float().contiguous()
     save_file(io, str(out / f"{name}.io.safetensors"))
     print(name, {k: list(v.shape) for k, v in io.items()})
 
