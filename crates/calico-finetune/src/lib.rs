@@ -14,7 +14,10 @@
 //!   translation / flip applied to points, boxes, camera geometry and map targets alike.
 //! - [`load_init`] puts a pre-training run's encoders in place through the run's `encoders.json`
 //!   ([`calico_train::Exports`]: `encoders.lidar.*` and `encoders.camera.*` with the checkpoint and config of
-//!   each), after checking that each exported config equals the model's; fuser, decoder and heads stay random.
+//!   each), after checking that each exported config equals the model's (the camera's without its
+//!   `backbone_init`); fuser, decoder and heads stay random. [`load_backbone_init`] loads the camera
+//!   backbone's `camera.backbone_init` (ImageNet weights, `calico_models::camera::import`) when no pre-trained
+//!   camera encoder replaces it; `init.json` records both.
 //! - [`run`] / [`resume`]: the run folder (`config.toml`, `init.json`, `metrics.jsonl`, `loss.png`,
 //!   `checkpoints/{last,final}.safetensors`, `summary.json`, and `run.lock`, held while a process trains
 //!   into it), then the evaluation: `results_nusc.json` in the official submission format and `metrics.json`
@@ -78,7 +81,7 @@ pub use data::{
     schedule_steps, steps_per_epoch,
 };
 pub use error::{Error, Result};
-pub use model::{InitReport, LoadedPart, Network, load_init};
+pub use model::{InitReport, LoadedPart, Network, load_backbone_init, load_init};
 pub use predict::{
     ClassIou, EvalOutcome, FinetunedModel, MAP_CLASS_NAMES, SegmentationReport, default_attribute,
     label_detections,

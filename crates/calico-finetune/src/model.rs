@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use calico_models::camera::CameraEncoderConfig;
+use calico_models::camera::{CameraEncoderConfig, ImportReport};
 use calico_models::config::Modality;
 use calico_models::lidar::{LidarEncoderConfig, LidarPoints};
 use calico_models::model::{BevFusion, BevFusionInput, BevFusionOutput, CAMERA_PREFIX, LIDAR_PREFIX};
@@ -34,18 +34,25 @@ impl std::fmt::Debug for Network {
     }
 }
 
-/// What [`load_init`] put in place.
+/// What the run started from (`init.json`): the pre-trained encoders [`load_init`] put in place and the image
+/// backbone weights [`load_backbone_init`] loaded (`camera.backbone_init`).
 #[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct InitReport {
-    /// The pre-training run folder.
-    pub run: PathBuf,
+    /// The pre-training run folder (`None`: no pre-trained encoders).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub run: Option<PathBuf>,
     /// Its method.
-    pub method: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub method: Option<String>,
     /// Per encoder: `(prefix, checkpoint, tensors loaded, elements loaded)`.
     pub loaded: Vec<LoadedPart>,
     /// Variables of the model left at their random initialisation.
     pub random_tensors: usize,
+    /// The camera backbone's ImageNet weights (`None`: none loaded, or the pre-trained camera encoder replaced
+    /// them).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub backbone: Option<ImportReport>,
 }
 
 /// One encoder loaded from one checkpoint.
@@ -133,7 +140,8 @@ pub fn load_init(net: &Network, cfg: &FinetuneConfig, run: &Path) -> Result<Init
     }
     if let (Some(model), Some(part)) = (&cfg.model.camera, exports.part(CAMERA_PREFIX)) {
         let pre: CameraEncoderConfig = part_config(part).map_err(&bad)?;
-        if &pre != model {
+        // Where the backbone's weights started from (`backbone_init`) is no part of the architecture.
+        if pre.architecture() != model.architecture() {
             return Err(bad(format!(
                 "its camera encoder config differs from the fine-tune model's (a fusion fine-tune needs the \
                  camera BEV on the LiDAR grid: pre-train with --set camera.vtransform.downsample=1); \
@@ -190,11 +198,40 @@ pub fn load_init(net: &Network, cfg: &FinetuneConfig, run: &Path) -> Result<Init
         )));
     }
     Ok(InitReport {
-        run: run.to_path_buf(),
-        method: exports.method.clone(),
+        run: Some(run.to_path_buf()),
+        method: Some(exports.method.clone()),
         random_tensors: vars.len() - total,
         loaded,
+        backbone: None,
     })
+}
+
+/// Loads the camera backbone's `camera.backbone_init` into `net` unless the pre-trained init `report` already
+/// put a camera encoder in place (which replaces every camera variable), and returns `report` with it
+/// (`None`: neither loaded anything).
+pub fn load_backbone_init(net: &Network, report: Option<InitReport>) -> Result<Option<InitReport>> {
+    let Some(camera) = net.model.camera_encoder() else {
+        return Ok(report);
+    };
+    if report
+        .as_ref()
+        .is_some_and(|r| r.loaded.iter().any(|p| p.prefix == CAMERA_PREFIX))
+    {
+        return Ok(report);
+    }
+    let Some(imported) = camera.load_backbone_init(&net.varmap, CAMERA_PREFIX)? else {
+        return Ok(report);
+    };
+    let mut report = report.unwrap_or_else(|| InitReport {
+        run: None,
+        method: None,
+        loaded: Vec::new(),
+        random_tensors: named_vars(&net.varmap).len(),
+        backbone: None,
+    });
+    report.random_tensors = report.random_tensors.saturating_sub(imported.loaded);
+    report.backbone = Some(imported);
+    Ok(Some(report))
 }
 
 /// The config of an exported part as the model's config type.

@@ -16,7 +16,7 @@ use serde::Serialize;
 use crate::config::FinetuneConfig;
 use crate::data::{FinetuneData, TrainBatch, batch_rng, build_shard, schedule_steps};
 use crate::error::{Error, Result};
-use crate::model::{InitReport, Network, load_init};
+use crate::model::{InitReport, Network, load_backbone_init, load_init};
 use crate::predict::{EvalOutcome, FinetunedModel};
 
 /// Whether a run evaluates its model once training is done.
@@ -41,7 +41,8 @@ pub struct FinetuneSummary {
     pub keyframes: usize,
     /// The fraction's scene (nuScenes) or segment (Waymo) names.
     pub scenes: Vec<String>,
-    /// What the pre-trained init loaded (`None`: random init); a resumed run reads it back from `init.json`.
+    /// What the pre-trained init and the backbone weights loaded (`None`: random init); a resumed run reads it
+    /// back from `init.json`.
     pub init: Option<InitReport>,
     /// Step the run started from (> 0 after a resume).
     pub start_step: u64,
@@ -112,8 +113,12 @@ pub fn run(
         }
         PhaseState::Partial => phase.restore(&net.varmap, &mut opt, &net.device)?,
         PhaseState::Fresh => {
-            if let Some(pre) = &cfg.init {
-                let report = load_init(&net, cfg, pre)?;
+            let pre = match &cfg.init {
+                Some(pre) => Some(load_init(&net, cfg, pre)?),
+                None => None,
+            };
+            let report = load_backbone_init(&net, pre)?;
+            if let Some(report) = report {
                 for p in &report.loaded {
                     observer.message(&format!(
                         "init: {} tensors ({} values) of {}* from {}",
@@ -121,6 +126,16 @@ pub fn run(
                         p.elements,
                         p.prefix,
                         p.checkpoint.display()
+                    ));
+                }
+                if let Some(b) = &report.backbone {
+                    observer.message(&format!(
+                        "init: {} tensors ({} values) of {}backbone.* from {} ({:?})",
+                        b.loaded,
+                        b.elements,
+                        crate::CAMERA_PREFIX,
+                        b.path.display(),
+                        b.source
                     ));
                 }
                 open.write_json(INIT_REPORT, &report)?;

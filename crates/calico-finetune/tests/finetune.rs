@@ -401,6 +401,68 @@ fn small_camera() -> calico_models::camera::CameraEncoderConfig {
 }
 
 #[test]
+fn backbone_weights_load_beside_a_lidar_init_and_are_recorded() {
+    use calico_models::camera::{BackboneInit, ImageBackbone, ResNet, Unmatched, WeightSource};
+    let tmp = tempfile::tempdir().unwrap();
+    let mut cfg = small(Task::Detection, Modality::Fusion);
+    let mut camera = small_camera();
+    // A torchvision-named state dict of the camera backbone, with the classifier calico has no place for.
+    let src = VarMap::new();
+    let vb = seeded_var_builder(&src, 31, DType::F32, &Device::Cpu);
+    let ImageBackbone::ResNet(r) = &camera.backbone else {
+        panic!("the tiny camera backbone is a ResNet")
+    };
+    ResNet::new(r, vb.clone()).unwrap();
+    vb.pp("fc").get((10, r.stage_channels(3)), "weight").unwrap();
+    let path = tmp.path().join("resnet.safetensors");
+    src.save(&path).unwrap();
+    camera.backbone_init = Some(BackboneInit {
+        path: path.clone(),
+        unmatched: Unmatched::Refuse,
+    });
+    cfg.model.camera = Some(camera);
+    // The pre-training run exports the LiDAR encoder only: the backbone weights load too.
+    let run = tmp.path().join("pretrain-prc");
+    fake_pretrain_run(&run, &cfg);
+    let net = Network::new(&cfg).unwrap();
+    let pre = load_init(&net, &cfg, &run).unwrap();
+    let lidar = pre.loaded[0].tensors;
+    let report = calico_finetune::load_backbone_init(&net, Some(pre))
+        .unwrap()
+        .unwrap();
+    let b = report.backbone.as_ref().unwrap();
+    assert_eq!(
+        (b.source, b.path.clone(), b.ignored.clone()),
+        (WeightSource::TorchvisionResNet, path, vec!["fc.weight".into()])
+    );
+    let prefix = format!("{CAMERA_PREFIX}backbone.");
+    let src_vars: std::collections::HashMap<String, Tensor> = named_vars(&src)
+        .into_iter()
+        .map(|(n, v)| (n, v.as_tensor().clone()))
+        .collect();
+    let mut n = 0;
+    for (name, v) in named_vars(&net.varmap) {
+        if let Some(local) = name.strip_prefix(&prefix) {
+            assert_eq!(values(v.as_tensor()), values(&src_vars[local]), "{name}");
+            n += 1;
+        }
+    }
+    assert_eq!(b.loaded, n);
+    assert_eq!(report.random_tensors, named_vars(&net.varmap).len() - lidar - n);
+    // What `init.json` holds reads back.
+    let json = serde_json::to_string(&report).unwrap();
+    assert_eq!(
+        serde_json::from_str::<calico_finetune::InitReport>(&json).unwrap(),
+        report
+    );
+    // Without a pre-training run the report holds the backbone alone.
+    let alone = calico_finetune::load_backbone_init(&Network::new(&cfg).unwrap(), None)
+        .unwrap()
+        .unwrap();
+    assert!(alone.run.is_none() && alone.loaded.is_empty() && alone.backbone.is_some());
+}
+
+#[test]
 fn the_default_pretraining_encoders_fit_the_tiny_fusion_finetune() {
     // `cargo xtask pretrain` (tiny) then `cargo xtask finetune --modality fusion --init RUN` must load both
     // encoders: `load_init` refuses any difference.
@@ -433,7 +495,7 @@ fn encoder_lr_scale_zero_keeps_the_pretrained_encoder_and_trains_the_rest() {
     let skip = RunOptions::default();
     let whole =
         calico_finetune::run(&cfg, &dir, &skip, calico_finetune::Evaluation::Skip, &mut Silent).unwrap();
-    assert_eq!(whole.init.as_ref().map(|i| i.run.clone()), Some(run.clone()));
+    assert_eq!(whole.init.as_ref().and_then(|i| i.run.clone()), Some(run.clone()));
     // A run stopped after its first step and resumed reports the init the interrupted run loaded.
     let (resumed, stop) = (
         tmp.path().join("resumed"),

@@ -14,8 +14,10 @@
 //!   region ids, and for camera stages the images warped by their augmentation ([`warp_image`](calico_images::warp_image)) with the
 //!   [`calico_models::camera::CameraGeometry`] that carries both the image and the BEV augmentation matrices.
 //! - [`run`] / [`resume`]: the run folder (`config.toml`, one folder per stage with `metrics.jsonl`,
-//!   `loss.png` and `checkpoints/{last,final}.safetensors`, plus `losses.png` and `summary.json`), reporting
-//!   progress to an [`Observer`]. The built-in world is written by `calico_sim::ensure_world` (xtask calls it).
+//!   `loss.png` and `checkpoints/{last,final}.safetensors`, and in a camera stage started from ImageNet
+//!   weights (`camera.backbone_init`) the [`INIT_RECORD`] of what was loaded, plus `losses.png` and
+//!   `summary.json`), reporting progress to an [`Observer`]. The built-in world is written by
+//!   `calico_sim::ensure_world` (xtask calls it).
 //!
 //! A key design decision: a batch is a pure function of `(seed, stage, epoch, batch index)`. The keyframe
 //! order of an epoch, every augmentation and every point sample come from ChaCha8 generators keyed by those
@@ -75,7 +77,7 @@ pub use pool_job::{
     JobPlace, KeyframePooling, PoolJob, PoolManifest, Recompute, Shard, bev_picture_png, pool_keyframes,
 };
 pub use regions::{CACHE_FORMAT, PoolCache, PoolReport, RegionCache, default_pooling, fnv1a64, pool_stored};
-pub use train::{LossTerms, StageFields, StageSummary, StepRecord};
+pub use train::{INIT_RECORD, LossTerms, StageFields, StageSummary, StepRecord};
 
 /// Threads candle's CPU kernels (and rayon) use: `RAYON_NUM_THREADS` when set, else every available core.
 pub fn compute_threads() -> usize {

@@ -8,7 +8,7 @@
 use std::path::Path;
 
 use calico_contrast::{BevFrame, ProjectionHead, ProjectionHeadConfig, foreground_weights};
-use calico_models::camera::{CameraEncoder, CameraGeometry};
+use calico_models::camera::{CameraEncoder, CameraGeometry, ImportReport};
 use calico_models::lidar::{LidarEncoder, LidarPoints, PointOrder};
 use calico_models::model::seeded_var_builder;
 use calico_train::LoadedCheckpoint;
@@ -200,6 +200,17 @@ impl StageModel {
             cfg: cfg.clone(),
             device: device.clone(),
         })
+    }
+
+    /// Loads `camera.backbone_init` into the camera encoder's backbone (`None`: the stage has no camera branch
+    /// or the config no init).
+    pub(crate) fn load_backbone_init(&self) -> Result<Option<ImportReport>> {
+        let Some(camera) = &self.camera else {
+            return Ok(None);
+        };
+        Ok(camera
+            .encoder
+            .load_backbone_init(&self.varmap, calico_models::model::CAMERA_PREFIX)?)
     }
 
     /// The trainable (and saved) variables.

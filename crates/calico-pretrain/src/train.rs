@@ -90,7 +90,10 @@ pub(crate) fn run_stage(args: StageArgs, observer: &mut dyn Observer<StageFields
     let mut opt = AdamW::new(model.varmap(), scfg.optim.clone())?;
     let start = match phase.state() {
         PhaseState::Partial => phase.restore(model.varmap(), &mut opt, device)?,
-        PhaseState::Fresh | PhaseState::Done => 0,
+        PhaseState::Fresh | PhaseState::Done => {
+            record_backbone_init(&model, phase.dir().path(), group.is_writer(), observer)?;
+            0
+        }
     };
     observer.phase_started(stage.name(), start, total);
     let stop = options.stop_at_step.map_or(total, |s| s.clamp(start, total));
@@ -135,6 +138,36 @@ pub(crate) fn run_stage(args: StageArgs, observer: &mut dyn Observer<StageFields
     let s = phase.summary(outcome, start..stop, wall_s, scfg.batch_size)?;
     observer.phase_finished(&s);
     Ok(s)
+}
+
+/// The file in a stage folder that records the image-backbone weights the stage started from.
+pub const INIT_RECORD: &str = "init.json";
+
+/// Loads `camera.backbone_init` into a fresh stage's camera encoder (stages with a camera branch: RAD, SimIPU,
+/// BEVDistill) and records what was loaded in `<stage>/init.json` (rank 0 writes it; every rank loads).
+fn record_backbone_init(
+    model: &StageModel,
+    stage_dir: &Path,
+    writer: bool,
+    observer: &mut dyn Observer<StageFields>,
+) -> Result<()> {
+    let Some(report) = model.load_backbone_init()? else {
+        return Ok(());
+    };
+    observer.message(&format!(
+        "init: {} tensors ({} values) of the camera backbone from {} ({:?})",
+        report.loaded,
+        report.elements,
+        report.path.display(),
+        report.source
+    ));
+    if writer {
+        let path = stage_dir.join(INIT_RECORD);
+        let json = serde_json::to_string_pretty(&report)
+            .map_err(|e| Error::InvalidArgument(format!("backbone init report as JSON: {e}")))?;
+        calico_io::write_atomic(&path, json.as_bytes())?;
+    }
+    Ok(())
 }
 
 /// Precise BN at the end of a stage: the batches of `steps` through the stage's training-mode forward, under

@@ -104,12 +104,42 @@ fn calico_takes_two_steps_per_stage(
     (t, dir, s)
 }
 
+/// A torchvision-named state dict (classifier included) of the camera backbone of `cfg`, seeded, in `dir`.
+fn imagenet_like_backbone(cfg: &PretrainConfig, dir: &Path) -> PathBuf {
+    use calico_models::camera::{ImageBackbone, ResNet};
+    let vm = candle_nn::VarMap::new();
+    let vb = calico_models::model::seeded_var_builder(&vm, 17, candle_core::DType::F32, &Device::Cpu);
+    let ImageBackbone::ResNet(r) = &cfg.camera.backbone else {
+        panic!("the tiny camera backbone is a ResNet")
+    };
+    ResNet::new(r, vb.clone()).unwrap();
+    vb.pp("fc").get((10, r.stage_channels(3)), "weight").unwrap();
+    let path = dir.join("resnet.safetensors");
+    vm.save(&path).unwrap();
+    path
+}
+
 #[test]
 fn calico_runs_prc_then_rad_and_writes_the_run_folder() {
-    let cfg = config(Method::Calico);
+    use calico_models::camera::{BackboneInit, ImportReport, Unmatched, WeightSource};
+    let mut cfg = config(Method::Calico);
+    let weights = tempfile::tempdir().unwrap();
+    cfg.camera.backbone_init = Some(BackboneInit {
+        path: imagenet_like_backbone(&cfg, weights.path()),
+        unmatched: Unmatched::Refuse,
+    });
     let (_t, dir, s) = calico_takes_two_steps_per_stage(&cfg, "calico");
     assert!(dir.join("losses.png").exists() && dir.join("summary.json").exists());
     assert_eq!(PretrainConfig::load(&dir.join("config.toml")).unwrap(), cfg);
+    // The RAD student started from the backbone weights, recorded in its stage folder (PRC has no camera).
+    let record = std::fs::read_to_string(dir.join("rad").join(calico_pretrain::INIT_RECORD)).unwrap();
+    let report: ImportReport = serde_json::from_str(&record).unwrap();
+    assert_eq!(
+        (report.source, report.ignored.clone()),
+        (WeightSource::TorchvisionResNet, vec!["fc.weight".into()])
+    );
+    assert!(report.loaded > 10 && report.missing.is_empty(), "{report:?}");
+    assert!(!dir.join("prc").join(calico_pretrain::INIT_RECORD).exists());
     // The RAD checkpoint holds the camera student only; the teacher is not trained or saved.
     let rad = checkpoint_weights(&s.stages[1].checkpoint).unwrap();
     assert!(rad.iter().any(|(k, _)| k.starts_with("model.encoders.camera.")));

@@ -490,6 +490,24 @@ mod tests {
     }
 
     #[test]
+    fn backbone_weights_set_for_the_pretraining_reach_every_camera_cell() {
+        let mut table = TableConfig::tiny();
+        table
+            .pretrain_overrides
+            .push(r#"camera.backbone_init={ path = "imagenet/resnet.safetensors" }"#.into());
+        let out = Path::new("runs/t");
+        let pre = table.pretrain_config(Method::Calico, out).unwrap();
+        let init = pre.camera.backbone_init.clone().unwrap();
+        assert_eq!(init.path, Path::new("imagenet/resnet.safetensors"));
+        // Random-init and pre-trained rows alike: the fine-tune's camera is the pre-training's.
+        for row in [Row::Calico, Row::RandCamera, Row::RadCamera] {
+            let cell = table.finetune_config(out, row, Task::Detection, 0.05, 0).unwrap();
+            let cam = cell.model.camera.as_ref().unwrap();
+            assert_eq!(cam.backbone_init.as_ref(), Some(&init), "{row:?}");
+        }
+    }
+
+    #[test]
     fn switching_a_table_cell_to_camera_only_keeps_its_bev_geometry() {
         let table = TableConfig::tiny();
         let out = Path::new("runs/t");

@@ -214,8 +214,8 @@ fn run_cell(
     ))
 }
 
-/// Whether two fine-tune configs describe the same run: equal once their dataset and pre-training paths are
-/// resolved (a cell fine-tuned with `--config` records absolute paths, the table relative ones).
+/// Whether two fine-tune configs describe the same run: equal once their dataset, pre-training and backbone-weights
+/// paths are resolved (a cell fine-tuned with `--config` records absolute paths, the table relative ones).
 fn same_run(a: &FinetuneConfig, b: &FinetuneConfig) -> bool {
     let resolved = |c: &FinetuneConfig| {
         let canon = |p: &Path| std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf());
@@ -223,6 +223,9 @@ fn same_run(a: &FinetuneConfig, b: &FinetuneConfig) -> bool {
         c.data.root = canon(&c.data.root);
         c.data.eval_root = c.data.eval_root.as_deref().map(canon);
         c.init = c.init.as_deref().map(canon);
+        if let Some(b) = c.model.camera.as_mut().and_then(|m| m.backbone_init.as_mut()) {
+            b.path = canon(&b.path);
+        }
         c
     };
     a == b || resolved(a) == resolved(b)
