@@ -9,6 +9,8 @@
 //!   renamed over the target.
 //! - [`replace_atomic`]: the same for writers that take a path (plotting backends, whole folders such as a
 //!   generated dataset): the closure writes the temporary path, which is then renamed.
+//! - [`tfrecord`]: TFRecord framing ([`tfrecord::masked_crc32c`], [`tfrecord::TfRecordWriter`]), shared by
+//!   Waymo segments (calico-data) and TensorBoard event files (calico-tensorboard).
 //!
 //! A key design decision: the temporary name is in the target's own folder (a rename never crosses file
 //! systems) and carries the process id, so two processes never write one temporary file, and a temporary
@@ -31,6 +33,7 @@
 #![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
 
 mod error;
+pub mod tfrecord;
 
 pub use error::{Error, Result};
 

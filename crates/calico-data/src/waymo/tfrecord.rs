@@ -4,9 +4,11 @@
 //! `masked = rotr(crc, 15) + 0xa282ead8` (TensorFlow "TFRecords format details"). The reader checks the length CRC
 //! **before** it trusts the length, caps the length (`max_record_bytes`, 256 MiB by default), and grows its one
 //! reusable buffer only as bytes actually arrive, so a corrupt or hostile length never sizes an allocation.
+//! The writer side (the masked CRC, the framing of one record, [`TfRecordWriter`]) is calico-io's
+//! [`calico_io::tfrecord`], re-exported here.
 
 use std::fs::File;
-use std::io::{BufReader, Read, Seek, SeekFrom, Write};
+use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
 use crate::{Error, Result};
@@ -14,15 +16,8 @@ use crate::{Error, Result};
 /// Default cap on one record's length (256 MiB; real Waymo frames are a few MiB).
 pub const DEFAULT_MAX_RECORD_BYTES: u64 = 256 << 20;
 
-const MASK_DELTA: u32 = 0xa282_ead8;
-const HEADER_BYTES: u64 = 12;
-const FOOTER_BYTES: u64 = 4;
-
-/// The masked CRC-32C that TFRecord stores.
-pub fn masked_crc32c(bytes: &[u8]) -> u32 {
-    let crc = crc32c::crc32c(bytes);
-    crc.rotate_right(15).wrapping_add(MASK_DELTA)
-}
+use calico_io::tfrecord::{FOOTER_BYTES, HEADER_BYTES};
+pub use calico_io::tfrecord::{TfRecordWriter, masked_crc32c};
 
 /// What is wrong with a record (carried by [`Error::TfRecord`] with the file and byte offset).
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -361,34 +356,6 @@ impl TfRecordIndex {
     }
 }
 
-/// Writes TFRecord framing to any writer.
-#[derive(Debug)]
-pub struct TfRecordWriter<W: Write> {
-    inner: W,
-}
-
-impl<W: Write> TfRecordWriter<W> {
-    /// Wraps a writer.
-    pub fn new(inner: W) -> Self {
-        Self { inner }
-    }
-
-    /// Appends one record.
-    pub fn write_record(&mut self, data: &[u8]) -> std::io::Result<()> {
-        let len = (data.len() as u64).to_le_bytes();
-        self.inner.write_all(&len)?;
-        self.inner.write_all(&masked_crc32c(&len).to_le_bytes())?;
-        self.inner.write_all(data)?;
-        self.inner.write_all(&masked_crc32c(data).to_le_bytes())
-    }
-
-    /// Flushes and returns the writer.
-    pub fn into_inner(mut self) -> std::io::Result<W> {
-        self.inner.flush()?;
-        Ok(self.inner)
-    }
-}
-
 /// Writes a whole TFRecord file atomically: a temporary file in the same folder, renamed on success.
 pub fn write_tfrecord_file<'a>(
     path: impl AsRef<Path>,
@@ -406,18 +373,6 @@ pub fn write_tfrecord_file<'a>(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn masked_crc_of_empty_matches_tensorflow() {
-        // crc32c("") = 0, so the masked value is the mask delta itself.
-        assert_eq!(masked_crc32c(b""), MASK_DELTA);
-        // crc32c("123456789") = 0xe3069283 (the CRC-32C check value).
-        assert_eq!(crc32c::crc32c(b"123456789"), 0xe306_9283);
-        assert_eq!(
-            masked_crc32c(b"123456789"),
-            0xe306_9283u32.rotate_right(15).wrapping_add(MASK_DELTA)
-        );
-    }
 
     #[test]
     fn reader_reuses_its_buffer() {
