@@ -8,6 +8,9 @@ pub enum Error {
     /// A file of the run folder could not be read or written.
     #[error(transparent)]
     Io(#[from] calico_io::Error),
+    /// A TensorBoard event file could not be written or read.
+    #[error(transparent)]
+    Events(#[from] calico_tensorboard::Error),
     /// A tensor operation failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),

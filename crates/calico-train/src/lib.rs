@@ -10,6 +10,9 @@
 //!   [`RngState`] of the run's `ChaCha8Rng` in one safetensors file, written atomically (calico-io).
 //! - [`MetricsLog`]: an append-only JSON-lines log that drops lines past the checkpoint on resume.
 //! - [`plot_series`]: loss curves as PNG.
+//! - TensorBoard event files in every run folder ([`STEP_EVENTS`], rebuilt from `metrics.jsonl` whenever the
+//!   log is opened and appended to with it; [`OUTPUT_EVENTS`], pictures and evaluation metrics, written with
+//!   [`write_output_events`]), so that `tensorboard --logdir runs/` follows training.
 //! - [`run_steps`] with [`StepPlan`]: the step loop every trainer shares (prefetching workers that deliver
 //!   batches in step order, a [`StepRecord`] per step, `last` checkpoints at a cadence), [`backward_step`]
 //!   (NaN guard, backward, AdamW), and the data order ([`epoch_order`], [`batch_rng`], [`derive_seed`]).
@@ -56,6 +59,7 @@ pub mod config;
 mod device;
 mod dist;
 mod error;
+mod events;
 mod exports;
 mod lifecycle;
 mod optim;
@@ -71,6 +75,9 @@ pub use config::{Preset, RunConfig};
 pub use device::DeviceSpec;
 pub use dist::{BUCKET_FLOATS, average_gradients, broadcast_vars};
 pub use error::{Error, Result};
+pub use events::{
+    OUTPUT_EVENTS, STEP_EVENTS, json_scalars, step_event, step_tag, write_output_events,
+};
 pub use exports::{EXPORTS_FILE, ExportedPart, Exports};
 pub use lifecycle::{
     Existing, Observer, OpenRun, RunKind, RunOptions, Silent, check_output_folder, read_summary, resume,

@@ -7,6 +7,7 @@
 //! <phase>/checkpoints/last.safetensors the newest good state (weights, AdamW moments, data position)
 //! <phase>/checkpoints/final.safetensors written once, after precise BN: the phase is done
 //! <phase>/loss.png                     every logged step
+//! <phase>/events.out.tfevents.calico.* TensorBoard: the steps, and loss.png (see calico-train's events)
 //! ```
 
 use std::ops::Range;
@@ -19,6 +20,7 @@ use serde::Serialize;
 
 use crate::checkpoint::{CheckpointMeta, LoadedCheckpoint, RngState, save_checkpoint};
 use crate::error::{Error, Result};
+use crate::events::write_output_events;
 use crate::optim::AdamW;
 use crate::run::RunDir;
 use crate::steps::{StepOutcome, StepPlan, StepRecord, logged_losses, plot_logged_loss, run_steps};
@@ -307,12 +309,17 @@ impl<'a> Phase<'a> {
         Ok(())
     }
 
-    /// `loss.png`: every logged step of the phase (across resumes) as one series.
+    /// `loss.png`: every logged step of the phase (across resumes) as one series; and the phase's output
+    /// events ([`crate::OUTPUT_EVENTS`]) with the picture, at the last logged step.
     pub fn plot_loss(&self, title: &str, series_name: &str) -> Result<()> {
         if !self.group.is_writer() {
             return Ok(());
         }
-        plot_logged_loss(&self.dir, title, series_name)
+        plot_logged_loss(&self.dir, title, series_name)?;
+        let step = logged_losses(&self.dir.metrics_path())?
+            .last()
+            .map_or(0, |p| p.0 as u64);
+        write_output_events(self.dir.path(), step, &[], &["loss"])
     }
 
     /// The summary of an invocation that ran steps `start..end` in `wall_s` seconds with `batch` keyframes a

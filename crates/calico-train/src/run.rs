@@ -3,6 +3,7 @@
 //! ```text
 //! <run>/config.toml          the fully resolved config (written once, checked on resume)
 //! <run>/metrics.jsonl        one JSON object per logged step, appended and flushed line by line
+//! <run>/events.out.tfevents.calico.steps   the same steps for TensorBoard (rebuilt from metrics.jsonl)
 //! <run>/checkpoints/last.safetensors   the newest good checkpoint (atomic)
 //! <run>/<name>.png           plots
 //! ```
@@ -101,19 +102,27 @@ impl RunDir {
         })
     }
 
+    /// `<run>/events.out.tfevents.calico.steps`: the logged steps as TensorBoard events.
+    pub fn step_events_path(&self) -> PathBuf {
+        self.root.join(crate::events::STEP_EVENTS)
+    }
+
     /// Opens the metrics log for appending. On resume, lines for steps after `keep_up_to_step` (written after
-    /// the last checkpoint) are dropped first, so the log never holds a step twice.
+    /// the last checkpoint) are dropped first, so the log never holds a step twice. The step events
+    /// ([`RunDir::step_events_path`]) are then rebuilt from the log, and every appended line is appended to
+    /// them too.
     pub fn metrics_log(&self, keep_up_to_step: Option<u64>) -> Result<MetricsLog> {
         let path = self.metrics_path();
         if let Some(last) = keep_up_to_step {
             truncate_after_step(&path, last)?;
         }
+        let events = crate::events::rebuild_step_events(&self.root, &path)?;
         let file = OpenOptions::new()
             .create(true)
             .append(true)
             .open(&path)
             .map_err(io_err("open", &path))?;
-        Ok(MetricsLog { path, file })
+        Ok(MetricsLog { path, file, events })
     }
 }
 
@@ -133,25 +142,34 @@ fn truncate_after_step(path: &Path, last: u64) -> Result<()> {
     Ok(write_atomic(path, kept.as_bytes())?)
 }
 
-/// An append-only JSON-lines log; each record is flushed as it is written.
+/// An append-only JSON-lines log, and its step events for TensorBoard; each record is flushed as it is
+/// written.
 #[derive(Debug)]
 pub struct MetricsLog {
     path: PathBuf,
     file: File,
+    events: calico_tensorboard::EventLog,
 }
 
 impl MetricsLog {
-    /// Appends one record (serialised as one JSON line).
+    /// Appends one record (serialised as one JSON line), then its event ([`crate::step_event`] of the line as
+    /// it is read back, so an appended event equals a rebuilt one).
     pub fn append<R: Serialize>(&mut self, record: &R) -> Result<()> {
-        let mut line = serde_json::to_string(record).map_err(|e| Error::BadConfig {
+        let bad = |e: serde_json::Error| Error::BadConfig {
             path: self.path.clone(),
             reason: e.to_string(),
-        })?;
+        };
+        let mut line = serde_json::to_string(record).map_err(bad)?;
+        let event = crate::events::step_event(&serde_json::from_str(&line).map_err(bad)?);
         line.push('\n');
         self.file
             .write_all(line.as_bytes())
             .map_err(io_err("append", &self.path))?;
-        Ok(self.file.flush().map_err(io_err("flush", &self.path))?)
+        self.file.flush().map_err(io_err("flush", &self.path))?;
+        if let Some(event) = event {
+            self.events.write(&event)?;
+        }
+        Ok(())
     }
 
     /// Reads every record of the log at `path`.

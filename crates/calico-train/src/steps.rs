@@ -70,6 +70,9 @@ pub struct StepRecord<T> {
     /// Seconds of the step this rank spent in collectives: the gradient all-reduce, SyncBN's statistics, the
     /// loss mean, waiting for the slowest rank included (0 in one process).
     pub comm_s: f64,
+    /// When the step ended, seconds since the Unix epoch (the wall time of its TensorBoard event, kept across
+    /// resumes).
+    pub unix_time_s: f64,
     /// Run-specific fields.
     #[serde(flatten)]
     pub extra: T,
@@ -122,6 +125,7 @@ where
                 data_wait_s,
                 step_s,
                 comm_s: out.stats.comm_s,
+                unix_time_s: calico_tensorboard::unix_time_s(),
                 extra: out.extra,
             };
             if let Some(log) = log.as_deref_mut() {

@@ -165,6 +165,52 @@ fn metrics_log_drops_lines_past_the_checkpoint_on_resume() {
 }
 
 #[test]
+fn step_events_equal_the_metrics_log_after_a_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = RunDir::create(dir.path()).unwrap();
+    let line = |step: u64, loss: f64| {
+        serde_json::json!({"step": step, "total_steps": 6, "loss": loss, "lr": 0.1 / step as f64,
+            "grad_norm": 2.0, "frames_per_s": 4.0, "unix_time_s": 1.7e9 + step as f64, "stage": "prc", "plrc": loss / 2.0})
+    };
+    let mut log = run.metrics_log(None).unwrap();
+    for step in 1..=5 {
+        log.append(&line(step, 1.0 / step as f64)).unwrap();
+    }
+    drop(log);
+    // A kill after step 5 with the checkpoint at step 3, and a torn last event.
+    let events = run.step_events_path();
+    let bytes = std::fs::read(&events).unwrap();
+    std::fs::write(&events, &bytes[..bytes.len() - 3]).unwrap();
+    let mut log = run.metrics_log(Some(3)).unwrap();
+    log.append(&line(4, 0.3)).unwrap();
+    drop(log);
+    let lines = calico_train::MetricsLog::read_all(&run.metrics_path()).unwrap();
+    let scalars = calico_tensorboard::scalars_of(&events).unwrap();
+    let mut want = Vec::new();
+    for l in &lines {
+        for (field, tag) in [("loss", "loss/total"), ("lr", "train/lr"), ("plrc", "loss/plrc")] {
+            want.push((l["step"].as_i64().unwrap(), tag.to_string(), l[field].as_f64().unwrap() as f32));
+        }
+    }
+    let mut got: Vec<(i64, String, f32)> = scalars
+        .iter()
+        .filter(|s| ["loss/total", "train/lr", "loss/plrc"].contains(&s.tag.as_str()))
+        .map(|s| (s.step, s.tag.clone(), s.value))
+        .collect();
+    got.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.cmp(&b.1)));
+    want.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.cmp(&b.1)));
+    assert_eq!(got, want);
+    let times: Vec<f64> = scalars
+        .iter()
+        .filter(|s| s.tag == "loss/total")
+        .map(|s| s.wall_time)
+        .collect();
+    assert_eq!(times, [1.0, 2.0, 3.0, 4.0].map(|s| 1.7e9 + s), "the recorded times");
+    let first = &calico_tensorboard::read_events(&events).unwrap()[0];
+    assert_eq!(first.file_version, calico_tensorboard::FILE_VERSION);
+}
+
+#[test]
 fn plots_a_png() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("loss.png");
