@@ -16,8 +16,10 @@ After every kill, before the resume, the folder is checked for partial files a r
 ones: every `*.json` parses, every `*.safetensors` has a whole safetensors header whose tensors fill the file,
 every line of every `*.jsonl` parses, and no `.tmp` file of an atomic write is left under a final name. At the
 end every file of the reference is compared with the killed run's: byte for byte (checkpoints, region ids, TOML,
-plots), JSON with wall-clock fields (`*_s`, `*_per_s`) and the fields that say what this attempt did (a resumed
-run's `start_step`, `pooled`) left out and the run folder's own path replaced by the reference's.
+plots), JSON with wall-clock fields (`*_s`, `*_per_s`, `unix_time_s` among them) and the fields that say what this
+attempt did (a resumed run's `start_step`, `pooled`) left out and the run folder's own path replaced by the
+reference's, and TensorBoard event files (`events.out.tfevents.*`) record by record, decoded, without the events'
+`wall_time` and without the scalars of wall-clock tags (`train/step_s`, `train/frames_per_s`).
 
 Then one attempt with a full disk (every file limited to half the size of the reference's largest, through
 RLIMIT_FSIZE): it must stop with an error naming the failed write and leave no partial file; the resume after it
@@ -211,6 +213,65 @@ def normalised(value, own: str, ref: str):
     return value
 
 
+def _varint(data: bytes, at: int):
+    value = shift = 0
+    while data[at] & 0x80:
+        value |= (data[at] & 0x7F) << shift
+        at, shift = at + 1, shift + 7
+    return value | (data[at] << shift), at + 1
+
+
+def _fields(data: bytes):
+    """The (field number, wire type, value) of a protobuf message, in order (values of length-delimited
+    fields as bytes, fixed-width ones as raw bytes)."""
+    at, out = 0, []
+    while at < len(data):
+        key, at = _varint(data, at)
+        number, wire = key >> 3, key & 7
+        if wire == 0:
+            value, at = _varint(data, at)
+        elif wire == 1:
+            value, at = data[at : at + 8], at + 8
+        elif wire == 2:
+            n, at = _varint(data, at)
+            value, at = data[at : at + n], at + n
+        elif wire == 5:
+            value, at = data[at : at + 4], at + 4
+        else:
+            raise ValueError(f"wire type {wire}")
+        out.append((number, wire, value))
+    return out
+
+
+def event_records(path: Path):
+    """The events of a TensorBoard event file (TFRecord framing; CRCs are not checked here, the files are
+    compared), each as its fields without `wall_time` (Event field 1) and its summary's values (field 5)
+    without those whose tag (Value field 1) is a wall-clock one."""
+    data, at, events = path.read_bytes(), 0, []
+    while at < len(data):
+        if at + 12 > len(data):
+            raise ValueError(f"truncated record header at byte {at}")
+        (n,) = struct.unpack_from("<Q", data, at)
+        record = data[at + 12 : at + 12 + n]
+        if len(record) != n or at + 16 + n > len(data):
+            raise ValueError(f"truncated record at byte {at}")
+        at += 16 + n
+        kept = []
+        for number, wire, value in _fields(record):
+            if number == 1:
+                continue
+            if number == 5:
+                values = []
+                for _, _, v in _fields(value):
+                    tag = next((t for num, _, t in _fields(v) if num == 1), b"").decode()
+                    if not tag.endswith(VOLATILE_SUFFIXES):
+                        values.append(v)
+                value = values
+            kept.append((number, wire, value))
+        events.append(kept)
+    return events
+
+
 def compare(ref: Path, got: Path):
     diffs = []
     names = {p.relative_to(ref) for p in ref.rglob("*") if p.is_file()}
@@ -230,6 +291,12 @@ def compare(ref: Path, got: Path):
             )
             if normalised(load(a), str(ref), str(ref)) != normalised(load(b), str(got), str(ref)):
                 diffs.append(f"{rel}: values differ")
+        elif rel.name.startswith("events.out.tfevents"):
+            try:
+                if event_records(a) != event_records(b):
+                    diffs.append(f"{rel}: events differ")
+            except (ValueError, IndexError) as e:
+                diffs.append(f"{rel}: {e}")
         elif rel.suffix == ".toml":
             if a.read_text().replace(str(ref), "") != b.read_text().replace(str(got), ""):
                 diffs.append(f"{rel}: text differs")
