@@ -19,7 +19,8 @@
 //!   `checkpoints/{last,final}.safetensors`, `summary.json`, and `run.lock`, held while a process trains
 //!   into it), then the evaluation: `results_nusc.json` in the official submission format and `metrics.json`
 //!   (detection: the `cargo xtask eval` object; segmentation: IoU per class at BEVFusion's thresholds and
-//!   mIoU).
+//!   mIoU). TensorBoard event files: the steps ([`calico_train::STEP_EVENTS`]), and the metrics as `eval/`
+//!   scalars with `loss.png` ([`calico_train::OUTPUT_EVENTS`]).
 //! - Waymo ([`FinetuneConfig::for_dataset`]): detection only, over [`WAYMO_CLASSES`] (vehicle, pedestrian,
 //!   cyclist) in the vehicle frame; the evaluation writes `results_waymo.json` ([`WaymoResults`]) and a
 //!   `metrics.json` with AP / APH at LEVEL_1 and LEVEL_2 from [`calico_eval::waymo`].

@@ -168,6 +168,9 @@ pub fn run(
         metrics = Some(model.evaluate_into(run_dir)?);
         eval_wall_s = t.elapsed().as_secs_f64();
     }
+    if options.group.is_writer() {
+        write_output_events(run_dir, stop)?;
+    }
     let losses = calico_train::logged_losses(&phase.dir().metrics_path())?;
     let summary = FinetuneSummary {
         run_dir: run_dir.to_path_buf(),
@@ -186,6 +189,24 @@ pub fn run(
     };
     open.write_summary(&summary)?;
     Ok(summary)
+}
+
+/// The run's output events for TensorBoard ([`calico_train::OUTPUT_EVENTS`]): the numbers of `metrics.json`
+/// (when the run has been evaluated) as `eval/<name>` scalars and `loss.png`, at `step`.
+fn write_output_events(run_dir: &Path, step: u64) -> Result<()> {
+    let path = run_dir.join("metrics.json");
+    let scalars = match path.is_file() {
+        true => {
+            let text = std::fs::read_to_string(&path).map_err(calico_io::io_err("read", &path))?;
+            let doc: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Run {
+                path: run_dir.to_path_buf(),
+                reason: format!("metrics.json is not JSON: {e}"),
+            })?;
+            calico_train::json_scalars("eval", &doc)
+        }
+        false => Vec::new(),
+    };
+    Ok(calico_train::write_output_events(run_dir, step, &scalars, &["loss"])?)
 }
 
 /// Continues the run in `run_dir` with the config stored there.

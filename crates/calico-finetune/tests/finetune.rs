@@ -324,6 +324,12 @@ fn a_tiny_finetune_lowers_its_loss_and_writes_a_valid_submission() {
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap();
     assert_eq!(json["NDS"].as_f64().unwrap(), report.nds);
+    // TensorBoard's copy: the metrics as `eval/` scalars and the loss picture, at the last step.
+    let events = dir.join(calico_train::OUTPUT_EVENTS);
+    let nds = calico_tensorboard::scalars_of(&events).unwrap();
+    let nds = nds.iter().find(|v| v.tag == "eval/NDS").unwrap();
+    assert_eq!((nds.step, nds.value), (14, report.nds as f32));
+    assert_eq!(calico_tensorboard::images_of(&events).unwrap()[0].0, "loss");
     let by_file = calico_eval::evaluate_results_file(
         dataset(),
         "v1.0-trainval",

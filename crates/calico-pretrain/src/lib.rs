@@ -14,7 +14,8 @@
 //!   region ids, and for camera stages the images warped by their augmentation ([`warp_image`](calico_images::warp_image)) with the
 //!   [`calico_models::camera::CameraGeometry`] that carries both the image and the BEV augmentation matrices.
 //! - [`run`] / [`resume`]: the run folder (`config.toml`, one folder per stage with `metrics.jsonl`,
-//!   `loss.png` and `checkpoints/{last,final}.safetensors`, plus `losses.png` and `summary.json`), reporting
+//!   `loss.png`, `checkpoints/{last,final}.safetensors` and TensorBoard event files, plus `losses.png`, its
+//!   event file and `summary.json`), reporting
 //!   progress to an [`Observer`]. The built-in world is written by `calico_sim::ensure_world` (xtask calls it).
 //!
 //! A key design decision: a batch is a pure function of `(seed, stage, epoch, batch index)`. The keyframe

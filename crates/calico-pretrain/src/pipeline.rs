@@ -164,7 +164,8 @@ fn exports(cfg: &PretrainConfig, stages: &[StageSummary]) -> Result<Exports> {
     })
 }
 
-/// All stage curves in `losses.png`, on a common axis of steps of the whole run.
+/// All stage curves in `losses.png`, on a common axis of steps of the whole run, and the picture in the run
+/// folder's output events (TensorBoard), at the steps done.
 fn plot_run(run_dir: &Path, stages: &[StageSummary]) -> Result<()> {
     let mut offset = 0.0;
     let mut series = Vec::new();
@@ -185,5 +186,7 @@ fn plot_run(run_dir: &Path, stages: &[StageSummary]) -> Result<()> {
         &series,
         (900, 520),
     )?;
+    let steps = stages.iter().map(|s| s.end_step).sum();
+    calico_train::write_output_events(run_dir, steps, &[], &["losses"])?;
     Ok(())
 }

@@ -140,10 +140,34 @@ pub fn pool_keyframes(
             },
         )
         .collect();
-    (
-        frames.into_iter().flatten().collect(),
-        errors.into_inner().unwrap_or_default(),
-    )
+    let mut errors = errors.into_inner().unwrap_or_default();
+    if let Some((dir, _)) = &job.pictures
+        && let Err(e) = write_picture_events(dir)
+    {
+        errors.push(e.to_string());
+    }
+    (frames.into_iter().flatten().collect(), errors)
+}
+
+/// The bird's-eye pictures of a job's picture folder (every `*.png`, by name) as TensorBoard images, tagged
+/// with their keyframe keys ([`calico_train::OUTPUT_EVENTS`] in the folder).
+fn write_picture_events(dir: &Path) -> Result<()> {
+    if !dir.is_dir() {
+        return Ok(());
+    }
+    let mut names = Vec::new();
+    for entry in std::fs::read_dir(dir).map_err(calico_io::io_err("list", dir))? {
+        let name = entry.map_err(calico_io::io_err("list", dir))?.file_name();
+        let name = name.to_string_lossy();
+        if let Some(stem) = name.strip_suffix(".png")
+            && !name.starts_with('.')
+        {
+            names.push(stem.to_string());
+        }
+    }
+    names.sort();
+    let names: Vec<&str> = names.iter().map(String::as_str).collect();
+    Ok(calico_train::write_output_events(dir, 0, &[], &names)?)
 }
 
 fn pool_keyframe(

@@ -3,6 +3,7 @@
 
 use calico_train::RunConfig as _;
 use std::path::{Path, PathBuf};
+use std::process::Command;
 use std::sync::OnceLock;
 
 use calico_models::lidar::LidarBackbone;
@@ -10,6 +11,7 @@ use calico_pretrain::{
     Error, Method, PhaseOutcome, Preset, PretrainConfig, PretrainData, RunOptions, RunSummary, Silent, Stage,
     build_batch,
 };
+use calico_testkit::python_tests_enabled;
 use calico_testkit::runs::{checkpoint_weights, files_under, relative_weight_difference};
 use calico_train::LoadedCheckpoint;
 use candle_core::Device;
@@ -109,6 +111,10 @@ fn calico_runs_prc_then_rad_and_writes_the_run_folder() {
     let cfg = config(Method::Calico);
     let (_t, dir, s) = calico_takes_two_steps_per_stage(&cfg, "calico");
     assert!(dir.join("losses.png").exists() && dir.join("summary.json").exists());
+    let pictures = calico_tensorboard::images_of(&dir.join(calico_train::OUTPUT_EVENTS)).unwrap();
+    assert_eq!((pictures[0].0.as_str(), pictures[0].1), ("losses", 4));
+    let steps = calico_tensorboard::scalars_of(&s.stages[0].dir.join(calico_train::STEP_EVENTS)).unwrap();
+    assert_eq!(steps.iter().filter(|v| v.tag == "loss/plrc").count(), 2);
     assert_eq!(PretrainConfig::load(&dir.join("config.toml")).unwrap(), cfg);
     // The RAD checkpoint holds the camera student only; the teacher is not trained or saved.
     let rad = checkpoint_weights(&s.stages[1].checkpoint).unwrap();
@@ -120,6 +126,45 @@ fn calico_runs_prc_then_rad_and_writes_the_run_folder() {
         matches!(err, Error::Train(calico_train::Error::RunExists { ref path }) if path == &dir),
         "{err}"
     );
+}
+
+/// The event files of a run read with TensorBoard's own `EventAccumulator`: every numeric field of every
+/// stage's `metrics.jsonl` is a scalar series with the line's step, value (float32) and time, and the loss
+/// pictures are images.
+#[test]
+fn tensorboard_reads_the_steps_and_pictures_of_a_run() {
+    if !python_tests_enabled("read a run's event files with TensorBoard (creates target/py/tensorboard)") {
+        return;
+    }
+    let python = calico_testkit::envs::TENSORBOARD.python().unwrap();
+    let (_t, dir, s) = calico_takes_two_steps_per_stage(&config(Method::Calico), "tensorboard");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/tensorboard_read.py");
+    let stages: Vec<&Path> = s.stages.iter().map(|st| st.dir.as_path()).collect();
+    let out = calico_testkit::run(Command::new(&python).arg(&script).arg(&dir).args(&stages)).unwrap();
+    let read: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let of = |p: &Path| &read[p.to_str().unwrap()];
+    assert_eq!(of(&dir)["images"]["losses"][0][0].as_u64(), Some(4), "{read}");
+    for stage in stages {
+        let got = of(stage);
+        let lines = calico_train::MetricsLog::read_all(&stage.join("metrics.jsonl")).unwrap();
+        let mut tags = 0;
+        for (field, value) in lines[0].as_object().unwrap() {
+            let (Some(tag), Some(_)) = (calico_train::step_tag(field), value.as_f64()) else {
+                continue;
+            };
+            let series = got["scalars"][&tag].as_array().unwrap_or_else(|| panic!("no {tag}: {got}"));
+            assert_eq!(series.len(), lines.len(), "{tag}");
+            for (e, line) in series.iter().zip(&lines) {
+                let (want, value) = (line[field].as_f64().unwrap() as f32, e[1].as_f64().unwrap() as f32);
+                assert_eq!(e[0].as_u64(), line["step"].as_u64(), "{tag}");
+                assert!((value - want).abs() <= f32::EPSILON * want.abs(), "{tag}: {value} vs {want}");
+                assert!((e[2].as_f64().unwrap() - line["unix_time_s"].as_f64().unwrap()).abs() < 1e-6);
+            }
+            tags += 1;
+        }
+        assert!(tags >= 8, "{tags} tags of {stage:?}: {got}");
+        assert_eq!(got["images"]["loss"][0], serde_json::json!([2, 800, 480]), "{got}");
+    }
 }
 
 /// Runs every baseline method of `config` for its two steps per stage.

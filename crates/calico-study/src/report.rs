@@ -277,7 +277,8 @@ pub fn markdown(cfg: &TableConfig, aggs: &[Aggregate]) -> String {
 }
 
 /// Writes `table.md` (the table, the paired differences, then per class), `table.json` (`aggregates`, `paired`,
-/// `paired_per_class`, `cells`), `table.png` (NDS vs label fraction) and `table_miou.png` into `out`.
+/// `paired_per_class`, `cells`), `table.png` (NDS vs label fraction) and `table_miou.png` into `out`, and the
+/// pictures as TensorBoard images (`calico_train::OUTPUT_EVENTS`).
 pub fn write_reports(cfg: &TableConfig, out: &Path, cells: &[CellResult]) -> Result<()> {
     let aggs = aggregate(cfg, cells);
     let paired = paired_diffs(cfg, cells);
@@ -329,6 +330,8 @@ pub fn write_reports(cfg: &TableConfig, out: &Path, cells: &[CellResult]) -> Res
             )?;
         }
     }
+    // The pictures for TensorBoard too (the table folder is a run beside its cells), at the cells done.
+    calico_train::write_output_events(out, cells.len() as u64, &[], &["table", "table_miou"])?;
     Ok(())
 }
 

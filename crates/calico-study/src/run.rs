@@ -163,7 +163,14 @@ fn pretrain(cfg: &TableConfig, method: Method, out: &Path) -> Result<()> {
 
 fn copy_stage(src: &Path, dst: &Path) -> Result<()> {
     std::fs::create_dir_all(dst.join("checkpoints")).map_err(calico_io::io_err("create folder", dst))?;
-    for rel in ["metrics.jsonl", "loss.png", "checkpoints/final.safetensors"] {
+    let files = [
+        "metrics.jsonl",
+        "loss.png",
+        "checkpoints/final.safetensors",
+        calico_train::STEP_EVENTS,
+        calico_train::OUTPUT_EVENTS,
+    ];
+    for rel in files {
         let (a, b) = (src.join(rel), dst.join(rel));
         if a.is_file() {
             let bytes = std::fs::read(&a).map_err(calico_io::io_err("read", &a))?;

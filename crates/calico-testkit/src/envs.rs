@@ -9,6 +9,13 @@ pub const WAYMO_WHEEL: &str = "waymo-open-dataset-tf-2-12-0==1.6.7";
 /// nuscenes-devkit 1.2.0 (the devkit parity and oracle tests of calico-data, calico-sim and calico-eval).
 pub const NUSCENES_DEVKIT: PythonEnv = PythonEnv::new("devkit", &["nuscenes-devkit==1.2.0"]);
 
+/// TensorBoard 2.22.0 with the protobuf and numpy it runs on (calico-pretrain's oracle test of the event files
+/// of a run, read with TensorBoard's own `EventAccumulator`).
+pub const TENSORBOARD: PythonEnv = PythonEnv::new(
+    "tensorboard",
+    &["tensorboard==2.22.0", "protobuf==7.37.0", "numpy==2.4.6"],
+);
+
 /// The official Waymo protos without TensorFlow: protobuf, numpy, crc32c and pillow, and [`WAYMO_WHEEL`]
 /// unzipped (its pregenerated `dataset_pb2`) for `PYTHONPATH` (calico-data's and calico-sim's Waymo oracles).
 pub const WAYMO_PROTOS: PythonEnv = PythonEnv::new(
