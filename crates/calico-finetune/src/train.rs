@@ -206,7 +206,12 @@ fn write_output_events(run_dir: &Path, step: u64) -> Result<()> {
         }
         false => Vec::new(),
     };
-    Ok(calico_train::write_output_events(run_dir, step, &scalars, &["loss"])?)
+    Ok(calico_train::write_output_events(
+        run_dir,
+        step,
+        &scalars,
+        &["loss"],
+    )?)
 }
 
 /// Continues the run in `run_dir` with the config stored there.

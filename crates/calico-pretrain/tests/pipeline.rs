@@ -152,18 +152,30 @@ fn tensorboard_reads_the_steps_and_pictures_of_a_run() {
             let (Some(tag), Some(_)) = (calico_train::step_tag(field), value.as_f64()) else {
                 continue;
             };
-            let series = got["scalars"][&tag].as_array().unwrap_or_else(|| panic!("no {tag}: {got}"));
+            let series = got["scalars"][&tag]
+                .as_array()
+                .unwrap_or_else(|| panic!("no {tag}: {got}"));
             assert_eq!(series.len(), lines.len(), "{tag}");
             for (e, line) in series.iter().zip(&lines) {
-                let (want, value) = (line[field].as_f64().unwrap() as f32, e[1].as_f64().unwrap() as f32);
+                let (want, value) = (
+                    line[field].as_f64().unwrap() as f32,
+                    e[1].as_f64().unwrap() as f32,
+                );
                 assert_eq!(e[0].as_u64(), line["step"].as_u64(), "{tag}");
-                assert!((value - want).abs() <= f32::EPSILON * want.abs(), "{tag}: {value} vs {want}");
+                assert!(
+                    (value - want).abs() <= f32::EPSILON * want.abs(),
+                    "{tag}: {value} vs {want}"
+                );
                 assert!((e[2].as_f64().unwrap() - line["unix_time_s"].as_f64().unwrap()).abs() < 1e-6);
             }
             tags += 1;
         }
         assert!(tags >= 8, "{tags} tags of {stage:?}: {got}");
-        assert_eq!(got["images"]["loss"][0], serde_json::json!([2, 800, 480]), "{got}");
+        assert_eq!(
+            got["images"]["loss"][0],
+            serde_json::json!([2, 800, 480]),
+            "{got}"
+        );
     }
 }
 

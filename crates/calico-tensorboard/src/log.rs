@@ -141,7 +141,10 @@ mod tests {
     #[test]
     fn the_file_name_is_tensorboards() {
         let name = event_file_name("steps");
-        assert!(name.starts_with("events.out.tfevents.") && name.ends_with(".steps"), "{name}");
+        assert!(
+            name.starts_with("events.out.tfevents.") && name.ends_with(".steps"),
+            "{name}"
+        );
         assert!(name.split('.').count() >= 6, "{name}");
     }
 
@@ -149,8 +152,14 @@ mod tests {
     fn a_log_reopened_for_appending_keeps_one_file_version() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("events.out.tfevents.test");
-        EventLog::append_to(&path).unwrap().scalars(1, 1.0, [("a", 1.0)]).unwrap();
-        EventLog::append_to(&path).unwrap().scalars(2, 2.0, [("a", 2.0)]).unwrap();
+        EventLog::append_to(&path)
+            .unwrap()
+            .scalars(1, 1.0, [("a", 1.0)])
+            .unwrap();
+        EventLog::append_to(&path)
+            .unwrap()
+            .scalars(2, 2.0, [("a", 2.0)])
+            .unwrap();
         let events = crate::read_events(&path).unwrap();
         assert_eq!(events.len(), 3);
         assert_eq!(events[0].file_version, crate::FILE_VERSION);

@@ -121,11 +121,7 @@ impl Event {
     }
 
     /// Scalars `(tag, value)` at `step` (one event, one value each).
-    pub fn scalars<'a>(
-        step: u64,
-        wall_time: f64,
-        values: impl IntoIterator<Item = (&'a str, f32)>,
-    ) -> Self {
+    pub fn scalars<'a>(step: u64, wall_time: f64, values: impl IntoIterator<Item = (&'a str, f32)>) -> Self {
         let value = values
             .into_iter()
             .map(|(tag, v)| Value {

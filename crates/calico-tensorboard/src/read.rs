@@ -35,9 +35,13 @@ pub fn records<'a>(path: &Path, bytes: &'a [u8]) -> Result<Vec<(u64, &'a [u8])>>
         };
         let rest = &bytes[at..];
         if (rest.len() as u64) < HEADER_BYTES {
-            return Err(bad(format!("{} bytes left, a header needs {HEADER_BYTES}", rest.len())));
+            return Err(bad(format!(
+                "{} bytes left, a header needs {HEADER_BYTES}",
+                rest.len()
+            )));
         }
-        let word = |from: usize| u32::from_le_bytes([rest[from], rest[from + 1], rest[from + 2], rest[from + 3]]);
+        let word =
+            |from: usize| u32::from_le_bytes([rest[from], rest[from + 1], rest[from + 2], rest[from + 3]]);
         let len_bytes = &rest[..8];
         if word(8) != masked_crc32c(len_bytes) {
             return Err(bad("length crc mismatch".to_string()));
@@ -116,18 +120,25 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("events.out.tfevents.t");
         let mut log = EventLog::create(&path).unwrap();
-        log.scalars(1, 10.0, [("loss/total", 0.5), ("train/lr", 1e-3)]).unwrap();
+        log.scalars(1, 10.0, [("loss/total", 0.5), ("train/lr", 1e-3)])
+            .unwrap();
         log.scalars(2, 11.0, [("loss/total", 0.25)]).unwrap();
         drop(log);
         let s = scalars_of(&path).unwrap();
         assert_eq!(s.len(), 3);
-        assert_eq!((s[2].tag.as_str(), s[2].step, s[2].value, s[2].wall_time), ("loss/total", 2, 0.25, 11.0));
+        assert_eq!(
+            (s[2].tag.as_str(), s[2].step, s[2].value, s[2].wall_time),
+            ("loss/total", 2, 0.25, 11.0)
+        );
         let mut bytes = std::fs::read(&path).unwrap();
         let n = bytes.len();
         bytes[n - 6] ^= 1;
         std::fs::write(&path, &bytes).unwrap();
         let err = read_events(&path).unwrap_err();
-        assert!(err.to_string().contains("data crc mismatch") && err.to_string().contains("events.out"), "{err}");
+        assert!(
+            err.to_string().contains("data crc mismatch") && err.to_string().contains("events.out"),
+            "{err}"
+        );
         std::fs::write(&path, &bytes[..n - 2]).unwrap();
         assert!(read_events(&path).unwrap_err().to_string().contains("truncated"));
     }

@@ -101,7 +101,12 @@ fn collect_numbers(tag: &str, value: &Value, out: &mut Vec<(String, f64)>) {
 
 /// Rewrites `<dir>/`[`OUTPUT_EVENTS`] atomically: `scalars` as one event at `step`, then the PNG pictures
 /// `<dir>/<name>.png` of `pictures` (those that exist), each tagged with its name, at `step`.
-pub fn write_output_events(dir: &Path, step: u64, scalars: &[(String, f64)], pictures: &[&str]) -> Result<()> {
+pub fn write_output_events(
+    dir: &Path,
+    step: u64,
+    scalars: &[(String, f64)],
+    pictures: &[&str],
+) -> Result<()> {
     let now = unix_time_s();
     let mut events = Vec::new();
     if !scalars.is_empty() {
@@ -157,7 +162,10 @@ mod tests {
         got.sort_by(|a, b| a.0.cmp(&b.0));
         assert_eq!(
             got,
-            [("eval/NDS".to_string(), 0.5), ("eval/tp_errors/mATE".to_string(), 1.0)]
+            [
+                ("eval/NDS".to_string(), 0.5),
+                ("eval/tp_errors/mATE".to_string(), 1.0)
+            ]
         );
     }
 }

@@ -75,9 +75,7 @@ pub use config::{Preset, RunConfig};
 pub use device::DeviceSpec;
 pub use dist::{BUCKET_FLOATS, average_gradients, broadcast_vars};
 pub use error::{Error, Result};
-pub use events::{
-    OUTPUT_EVENTS, STEP_EVENTS, json_scalars, step_event, step_tag, write_output_events,
-};
+pub use events::{OUTPUT_EVENTS, STEP_EVENTS, json_scalars, step_event, step_tag, write_output_events};
 pub use exports::{EXPORTS_FILE, ExportedPart, Exports};
 pub use lifecycle::{
     Existing, Observer, OpenRun, RunKind, RunOptions, Silent, check_output_folder, read_summary, resume,

@@ -189,7 +189,11 @@ fn step_events_equal_the_metrics_log_after_a_resume() {
     let mut want = Vec::new();
     for l in &lines {
         for (field, tag) in [("loss", "loss/total"), ("lr", "train/lr"), ("plrc", "loss/plrc")] {
-            want.push((l["step"].as_i64().unwrap(), tag.to_string(), l[field].as_f64().unwrap() as f32));
+            want.push((
+                l["step"].as_i64().unwrap(),
+                tag.to_string(),
+                l[field].as_f64().unwrap() as f32,
+            ));
         }
     }
     let mut got: Vec<(i64, String, f32)> = scalars
@@ -205,7 +209,11 @@ fn step_events_equal_the_metrics_log_after_a_resume() {
         .filter(|s| s.tag == "loss/total")
         .map(|s| s.wall_time)
         .collect();
-    assert_eq!(times, [1.0, 2.0, 3.0, 4.0].map(|s| 1.7e9 + s), "the recorded times");
+    assert_eq!(
+        times,
+        [1.0, 2.0, 3.0, 4.0].map(|s| 1.7e9 + s),
+        "the recorded times"
+    );
     let first = &calico_tensorboard::read_events(&events).unwrap()[0];
     assert_eq!(first.file_version, calico_tensorboard::FILE_VERSION);
 }
