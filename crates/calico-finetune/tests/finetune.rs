@@ -748,8 +748,16 @@ fn two_ranks_fine_tune_what_one_process_fine_tunes_at_the_same_global_batch() {
                 .collect()
         };
         let ckpt = |d: &Path| d.join("checkpoints/final.safetensors");
-        let weights =
-            |d: &Path| calico_testkit::runs::relative_weight_difference(&ckpt(&one), &ckpt(d)).unwrap();
+        // The running statistics of TransFusion's query-position embedding (`self_posembed`'s BatchNorm) are
+        // those of the proposals' positions, a top-k of the heatmap: a rounding-level difference of the weights
+        // after step 1 moves one proposal in step 2, and these statistics with it, as far as a training step
+        // (measured on an AVX-512 machine: 6.6 of the 6.6 squared difference between the runs; every other
+        // tensor 0.006 or less). They are left out of the weight comparison; the losses and gradient norms
+        // above see the flip too and stay within their bounds.
+        let hidden = |n: &str| n.contains("self_posembed.position_embedding_head.1.running_");
+        let weights = |d: &Path| {
+            calico_testkit::runs::relative_weight_difference_except(&ckpt(&one), &ckpt(d), hidden).unwrap()
+        };
         let rel = |x: f64, y: f64| (x - y).abs() / x.abs();
         let (base, path_spread, ranks) = (figures(&one), figures(&generic), figures(&two));
         let names = [

@@ -16,6 +16,9 @@ use calico_ops::testing::{compare_modes, rounding_floor};
 const PERTURBATION: f64 = 1e-6;
 /// How far beyond its rounding floor a gradient may differ.
 const FLOOR_FACTOR: f64 = 4.0;
+/// A gradient norm below this fraction of the step's largest is zero to f32 rounding (the TransFusion step's
+/// exact zeros measure 1e-11 to 2e-9 of it, its smallest other gradients 4e-4).
+const NEGLIGIBLE: f64 = 1e-6;
 use candle_core::{DType, Tensor};
 use candle_nn::VarMap;
 use lidar_common::{cpu, randn_seeded, rig_geometry, synthetic_frame, tiny_lidar_small};
@@ -28,7 +31,23 @@ use nn_common::trainable;
 fn assert_step_agrees(vm: &VarMap, step: impl Fn() -> calico_models::Result<Tensor>) {
     let vars = trainable(vm);
     let cmp = compare_modes(&vars, &step).unwrap();
-    let floor = rounding_floor(&vars, &cmp.fused, PERTURBATION, &[1, 2], &step).unwrap();
+    let mut floor = rounding_floor(&vars, &cmp.fused, PERTURBATION, &[1, 2], &step).unwrap();
+    // A bias that a training-mode batch norm follows (TransFusion's position-embedding convolutions) has a zero
+    // gradient in exact arithmetic, so both runs give rounding noise, whose relative error means nothing: such a
+    // gradient (norm below NEGLIGIBLE x the step's largest gradient norm, in both runs) must only stay that small.
+    // Their relative error is heavy-tailed noise: it passed 4 x its floor on an AVX2 machine and not on AVX-512.
+    let norm = |g: &Option<Vec<f64>>| {
+        g.as_ref()
+            .map_or(0.0, |g| g.iter().map(|v| v * v).sum::<f64>().sqrt())
+    };
+    let largest = |grads: &[Option<Vec<f64>>]| grads.iter().map(norm).fold(0.0, f64::max);
+    let (big_f, big_g) = (largest(&cmp.fused.grads), largest(&cmp.generic.grads));
+    for (i, (gf, gg)) in cmp.fused.grads.iter().zip(&cmp.generic.grads).enumerate() {
+        let (rf, rg) = (norm(gf) / big_f, norm(gg) / big_g);
+        if rf < NEGLIGIBLE && rg < NEGLIGIBLE {
+            floor[i] = f64::INFINITY;
+        }
+    }
     let mut rows: Vec<(String, f64, f64)> = cmp
         .grad_rel_errs()
         .into_iter()

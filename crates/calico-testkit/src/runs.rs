@@ -29,6 +29,13 @@ pub fn checkpoint_weights(path: &Path) -> Result<Vec<(String, Vec<f32>)>> {
 /// `|a − b| / |a|` over every `model.*` value of two checkpoints (L2 norms), refusing checkpoints whose tensor
 /// names or sizes differ.
 pub fn relative_weight_difference(a: &Path, b: &Path) -> Result<f64> {
+    relative_weight_difference_except(a, b, |_| false)
+}
+
+/// [`relative_weight_difference`] over the tensors whose name `skip` rejects (e.g. the parameters a
+/// training-mode batch norm hides from the loss: their gradient is zero in exact arithmetic, so an optimizer
+/// step moves them on the sign of rounding noise).
+pub fn relative_weight_difference_except(a: &Path, b: &Path, skip: impl Fn(&str) -> bool) -> Result<f64> {
     let (wa, wb) = (checkpoint_weights(a)?, checkpoint_weights(b)?);
     let shape = |w: &[(String, Vec<f32>)]| w.iter().map(|(k, v)| (k.clone(), v.len())).collect::<Vec<_>>();
     if shape(&wa) != shape(&wb) {
@@ -38,7 +45,10 @@ pub fn relative_weight_difference(a: &Path, b: &Path) -> Result<f64> {
         });
     }
     let (mut diff, mut norm) = (0f64, 0f64);
-    for ((_, x), (_, y)) in wa.iter().zip(&wb) {
+    for ((name, x), (_, y)) in wa.iter().zip(&wb) {
+        if skip(name) {
+            continue;
+        }
         for (p, q) in x.iter().zip(y) {
             diff += (f64::from(*p) - f64::from(*q)).powi(2);
             norm += f64::from(*p).powi(2);
