@@ -250,6 +250,10 @@ impl<'a> Phase<'a> {
             workers: feed.workers,
             prefetch_batches: feed.prefetch_batches,
             checkpoint_every_steps: feed.checkpoint_every_steps,
+            device: varmap
+                .all_vars()
+                .first()
+                .map_or(candle_core::DeviceLocation::Cpu, |v| v.device().location()),
         };
         let last = self.last_path();
         let t0 = Instant::now();

@@ -29,6 +29,8 @@ pub struct StepPlan {
     pub prefetch_batches: usize,
     /// A `last` checkpoint after every this many completed steps (and always at `stop`).
     pub checkpoint_every_steps: u64,
+    /// The device the steps run on (named in every log line).
+    pub device: candle_core::DeviceLocation,
 }
 
 /// What a training step reports to the loop.
@@ -73,6 +75,8 @@ pub struct StepRecord<T> {
     /// When the step ended, seconds since the Unix epoch (the wall time of its TensorBoard event, kept across
     /// resumes).
     pub unix_time_s: f64,
+    /// The device that ran the step: `cpu`, `cuda:N` (`metal:N`).
+    pub device: String,
     /// Run-specific fields.
     #[serde(flatten)]
     pub extra: T,
@@ -126,6 +130,7 @@ where
                 step_s,
                 comm_s: out.stats.comm_s,
                 unix_time_s: calico_tensorboard::unix_time_s(),
+                device: device_name(plan.device),
                 extra: out.extra,
             };
             if let Some(log) = log.as_deref_mut() {
@@ -217,6 +222,15 @@ pub fn plot_logged_loss(dir: &RunDir, title: &str, series_name: &str) -> Result<
     plot_series(&dir.path().join("loss.png"), title, &series, (800, 480))
 }
 
+/// `cpu`, `cuda:N` or `metal:N`, as `--device` writes them.
+pub fn device_name(location: candle_core::DeviceLocation) -> String {
+    match location {
+        candle_core::DeviceLocation::Cpu => "cpu".to_string(),
+        candle_core::DeviceLocation::Cuda { gpu_id } => format!("cuda:{gpu_id}"),
+        candle_core::DeviceLocation::Metal { gpu_id } => format!("metal:{gpu_id}"),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -229,6 +243,7 @@ mod tests {
             workers,
             prefetch_batches: 2,
             checkpoint_every_steps: 4,
+            device: candle_core::DeviceLocation::Cpu,
         }
     }
 
@@ -290,7 +305,11 @@ mod tests {
             },
         );
         let lines = MetricsLog::read_all(&run.metrics_path()).unwrap_or_default();
-        assert!(lines.iter().all(|v| v["tag"] == 7 && v["total_steps"] == 10));
+        assert!(
+            lines
+                .iter()
+                .all(|v| v["tag"] == 7 && v["total_steps"] == 10 && v["device"] == "cpu")
+        );
         let log_lines = logged_losses(&run.metrics_path()).unwrap().len();
         Driven {
             result,
@@ -319,6 +338,14 @@ mod tests {
         assert_eq!(d.seen.len(), 5);
         assert_eq!(d.checkpoints, vec![4]);
         assert_eq!(d.log_lines, 5);
+    }
+
+    #[test]
+    fn devices_are_named_as_the_device_flag_names_them() {
+        use candle_core::DeviceLocation as L;
+        assert_eq!(device_name(L::Cpu), "cpu");
+        assert_eq!(device_name(L::Cuda { gpu_id: 3 }), "cuda:3");
+        assert_eq!(device_name(L::Metal { gpu_id: 1 }), "metal:1");
     }
 
     #[test]
